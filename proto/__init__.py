@@ -1,0 +1,73 @@
+"""zenloc wire contract: what robots, the service and clients exchange.
+
+* ``proto.keys``   - every zenoh key expression (built and parsed in one place)
+* ``proto.models`` - frozen pydantic models; SI units; finite floats only
+* ``proto.wire``   - ``encode(model) -> bytes`` / ``decode(bytes) -> model``:
+  a versioned binary frame with a JSON header and raw numpy array payloads
+* ``proto.errors`` - ``ProtoError`` and subclasses, each with a stable ``code``
+
+Depends only on the standard library, numpy and pydantic, so any client can
+use it without pulling in zenoh, gtsam or scipy.
+"""
+
+from . import keys
+from .errors import (
+    DecodeError,
+    EncodeError,
+    InvalidKey,
+    InvalidName,
+    MessageTooLarge,
+    ProtoError,
+    ValidationFailed,
+)
+from .keys import ParsedKey
+from .models import (
+    KNOWN_ERROR_CODES,
+    MAX_BEAMS,
+    MAX_TRAJECTORY,
+    ErrorReply,
+    LaserScan2D,
+    Odometry2D,
+    Pose2D,
+    PoseEstimate2D,
+    PoseQuery,
+    RobotStatus,
+    ScanAck,
+    ServiceStatus,
+    Trajectory2D,
+    parse_pose_query,
+)
+from .names import validate_name
+from .wire import MAX_MESSAGE_BYTES, TYPE_IDS, WIRE_VERSION, decode, encode
+
+__all__ = [
+    "keys",
+    "ParsedKey",
+    "validate_name",
+    "ProtoError",
+    "DecodeError",
+    "MessageTooLarge",
+    "EncodeError",
+    "ValidationFailed",
+    "InvalidName",
+    "InvalidKey",
+    "MAX_BEAMS",
+    "MAX_TRAJECTORY",
+    "MAX_MESSAGE_BYTES",
+    "KNOWN_ERROR_CODES",
+    "WIRE_VERSION",
+    "TYPE_IDS",
+    "Pose2D",
+    "LaserScan2D",
+    "Odometry2D",
+    "PoseEstimate2D",
+    "Trajectory2D",
+    "ScanAck",
+    "ErrorReply",
+    "RobotStatus",
+    "ServiceStatus",
+    "PoseQuery",
+    "parse_pose_query",
+    "encode",
+    "decode",
+]

@@ -1,0 +1,444 @@
+"""Message models. Units are SI throughout: metres, radians, seconds.
+
+Every model is frozen and forbids unknown fields, so a typo on the sender side
+fails loudly instead of being silently dropped. Every float must be finite:
+one NaN in a factor graph poisons the whole solution, so it is stopped here.
+
+Array fields are numpy arrays validated with vectorised checks (no per-element
+Python). Stored arrays are read-only; inputs that could still be mutated by
+the caller are copied, immutable ones (e.g. views on a received bytes payload)
+are kept zero-copy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Annotated, Any, Literal, Optional
+
+import numpy as np
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationError,
+    ValidationInfo,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+
+from .errors import ValidationFailed
+from .names import validate_name
+
+__all__ = [
+    "MAX_BEAMS",
+    "MAX_TRAJECTORY",
+    "KNOWN_ERROR_CODES",
+    "Pose2D",
+    "LaserScan2D",
+    "Odometry2D",
+    "PoseEstimate2D",
+    "Trajectory2D",
+    "ScanAck",
+    "ErrorReply",
+    "RobotStatus",
+    "ServiceStatus",
+    "PoseQuery",
+    "parse_pose_query",
+]
+
+MAX_BEAMS = 8192
+MAX_TRAJECTORY = 2_000_000
+TWO_PI = 2.0 * math.pi
+FOV_SLACK = 1e-6  # drivers often report n = 2pi/inc + 1 beams; allow the rounding
+MAX_ANGLE_INCREMENT = 0.2
+MAX_RANGE = 1000.0
+MAX_INT = 2**63 - 1  # keep counters representable as int64 for non-Python peers
+
+# Codes the service emits in ErrorReply.code. Documentation, not an enum: the
+# field accepts any name so older clients survive new codes.
+KNOWN_ERROR_CODES: tuple[str, ...] = (
+    "decode",
+    "validation",
+    "invalid_key",
+    "invalid_name",
+    "time_backwards",
+    "unknown_robot",
+    "backpressure",
+    "oversized",
+    "internal",
+)
+
+# --------------------------------------------------------------------------- scalars
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Count = Annotated[int, Field(ge=0, le=MAX_INT)]
+
+
+def _named(what: str):
+    return Annotated[str, AfterValidator(lambda v: validate_name(v, what))]
+
+
+RobotName = _named("robot")
+FrameName = _named("frame_id")
+CodeName = _named("error code")
+
+# --------------------------------------------------------------------------- arrays
+
+
+def _is_immutable(a: np.ndarray) -> bool:
+    """True if nobody can write through ``a`` or any array it views."""
+    base: Any = a
+    while isinstance(base, np.ndarray):
+        if base.flags.writeable:
+            return False
+        base = base.base
+    return base is None or isinstance(base, bytes)
+
+
+# Validation context used by proto.wire.decode: on the wire, arrays must come
+# from binary descriptors; a JSON list there is a non-canonical encoding.
+WIRE_CONTEXT: dict[str, bool] = {"wire": True}
+
+
+def _coerce(v: Any, dtype: np.dtype, what: str, info: ValidationInfo) -> np.ndarray:
+    """Numeric input -> C-contiguous read-only array of ``dtype``."""
+    ctx = info.context
+    if isinstance(ctx, dict) and ctx.get("wire") and not isinstance(v, np.ndarray):
+        raise ValueError(f"{what} must be a binary array on the wire, not JSON")
+    try:
+        a = v if isinstance(v, np.ndarray) else np.asarray(v)
+    except Exception as exc:  # ragged lists etc.; pydantic only catches ValueError
+        raise ValueError(f"{what} is not a numeric array: {exc}") from None
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{what} must be numeric, got dtype {a.dtype}")
+    if type(a) is np.ndarray and a.dtype == dtype and a.flags.c_contiguous and _is_immutable(a):
+        return a
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf, caught by caller
+        a = np.array(a, dtype=dtype, order="C", copy=True)
+    a.flags.writeable = False
+    return a
+
+
+def _require_finite(a: np.ndarray, what: str) -> None:
+    if not np.isfinite(a).all():
+        raise ValueError(f"{what} contains NaN or inf")
+
+
+def _ranges(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float32), "ranges", info)
+    if a.ndim != 1:
+        raise ValueError(f"ranges must be 1-D, got shape {a.shape}")
+    if not 1 <= a.size <= MAX_BEAMS:
+        raise ValueError(f"ranges must have 1..{MAX_BEAMS} beams, got {a.size}")
+    _require_finite(a, "ranges")  # also catches float64 values beyond float32 range
+    if (a < 0).any():
+        raise ValueError("ranges must be >= 0")
+    return a
+
+
+def _covariance(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), "covariance", info)
+    if a.shape != (3, 3):
+        raise ValueError(f"covariance must be 3x3, got shape {a.shape}")
+    _require_finite(a, "covariance")
+    scale = float(np.abs(a).max())
+    if float(np.abs(a - a.T).max()) > 1e-9 * scale:
+        raise ValueError("covariance is not symmetric")
+    # Tolerance scales with magnitude (floor 1e-12): eigvalsh round-off on a
+    # singular but PSD matrix grows with its entries.
+    if float(np.linalg.eigvalsh(a).min()) < -1e-12 * max(1.0, scale):
+        raise ValueError("covariance is not positive semi-definite")
+    if not np.array_equal(a, a.T):
+        # exact symmetry: solvers (gtsam) may assert on it
+        a = (a + a.T) * 0.5
+        a.flags.writeable = False
+    return a
+
+
+def _stamps(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), "stamps", info)
+    if a.ndim != 1:
+        raise ValueError(f"stamps must be 1-D, got shape {a.shape}")
+    if a.size > MAX_TRAJECTORY:
+        raise ValueError(f"trajectory longer than {MAX_TRAJECTORY}: {a.size}")
+    _require_finite(a, "stamps")
+    if a.size > 1 and (np.diff(a) < 0).any():
+        raise ValueError("stamps must be non-decreasing")
+    return a
+
+
+def _poses(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), "poses", info)
+    if a.size == 0 and a.shape != (0, 3):  # allow [] for an empty trajectory
+        a = a.reshape(0, 3)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"poses must have shape (N, 3) [x, y, theta], got {a.shape}")
+    if a.shape[0] > MAX_TRAJECTORY:
+        raise ValueError(f"trajectory longer than {MAX_TRAJECTORY}: {a.shape[0]}")
+    _require_finite(a, "poses")
+    return a
+
+
+def _array_type(fn, schema: dict):
+    # model_dump(mode="json") / model_json_schema() need a list view; the binary
+    # wire format (proto.wire) never uses it.
+    return Annotated[
+        np.ndarray,
+        PlainValidator(fn),
+        PlainSerializer(lambda a: a.tolist(), when_used="json"),
+        WithJsonSchema(schema),
+    ]
+
+
+_NUMS = {"type": "array", "items": {"type": "number"}}
+Ranges = _array_type(_ranges, _NUMS)
+Covariance = _array_type(_covariance, {"type": "array", "items": _NUMS})
+Stamps = _array_type(_stamps, _NUMS)
+Poses = _array_type(_poses, {"type": "array", "items": _NUMS})
+
+# --------------------------------------------------------------------------- base
+
+
+def _frozen_value(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        # not the bytes: -0.0 == 0.0 but their bytes differ, and hash must follow __eq__
+        return (v.dtype.str, v.shape)
+    if isinstance(v, dict):
+        return tuple(sorted((k, _frozen_value(x)) for k, x in v.items()))
+    if isinstance(v, (list, tuple)):
+        return tuple(_frozen_value(x) for x in v)
+    return v
+
+
+def _values_equal(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.shape == b.shape
+            and a.dtype == b.dtype
+            and bool(np.array_equal(a, b))
+        )
+    return a == b
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
+
+    # pydantic's default __eq__/__hash__ choke on ndarray fields (ambiguous
+    # truth value / unhashable); compare arrays by dtype, shape and content.
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(
+            _values_equal(getattr(self, f), getattr(other, f)) for f in type(self).model_fields
+        )
+
+    def __hash__(self) -> int:
+        fields = tuple(_frozen_value(getattr(self, f)) for f in type(self).model_fields)
+        return hash((type(self).__name__,) + fields)
+
+
+class _PoseLike:
+    # no annotations here: pydantic would try to turn them into fields
+    def as_array(self) -> np.ndarray:
+        """[x, y, theta] as float64."""
+        return np.array([self.x, self.y, self.theta], dtype=np.float64)
+
+
+_STAMP = "Time in seconds (sender's clock, e.g. UNIX epoch or log time); > 0"
+
+# --------------------------------------------------------------------------- models
+
+
+class Pose2D(_PoseLike, _Model):
+    x: Finite = Field(0.0, description="metres")
+    y: Finite = Field(0.0, description="metres")
+    theta: Finite = Field(0.0, description="heading in radians; not normalised")
+
+
+class LaserScan2D(_Model):
+    stamp: Finite = Field(gt=0, description=_STAMP)
+    seq: Count = Field(description="sender's scan counter, echoed in ScanAck.seq")
+    frame_id: FrameName = Field("laser", description="sensor frame name")
+    mount: Pose2D = Field(default_factory=Pose2D, description="sensor pose in base_link (m, rad)")
+    angle_min: Finite = Field(ge=-TWO_PI, le=TWO_PI, description="angle of beam 0, radians")
+    angle_increment: Finite = Field(
+        description=f"radians between beams; 0 < |inc| <= {MAX_ANGLE_INCREMENT}, sign = sweep direction"
+    )
+    range_min: Finite = Field(ge=0, description="metres")
+    range_max: Finite = Field(gt=0, le=MAX_RANGE, description="metres; > range_min")
+    ranges: Ranges = Field(
+        description="metres, float32, 1..MAX_BEAMS beams, finite and >= 0; values "
+        "outside [range_min, range_max] mean 'no return'"
+    )
+
+    @field_validator("angle_increment")
+    @classmethod
+    def _check_increment(cls, v: float) -> float:
+        if not 0.0 < abs(v) <= MAX_ANGLE_INCREMENT:
+            raise ValueError(f"angle_increment must satisfy 0 < |inc| <= {MAX_ANGLE_INCREMENT}")
+        return v
+
+    @model_validator(mode="after")
+    def _check_geometry(self) -> "LaserScan2D":
+        if self.range_max <= self.range_min:
+            raise ValueError("range_max must be > range_min")
+        sweep = (self.ranges.size - 1) * self.angle_increment
+        if abs(sweep) > TWO_PI + FOV_SLACK:
+            raise ValueError(f"field of view {abs(sweep):.6f} rad exceeds 2*pi")
+        if abs(self.angle_min + sweep) > TWO_PI + FOV_SLACK:
+            raise ValueError("last beam angle is outside [-2*pi, 2*pi]")
+        return self
+
+    def angles(self) -> np.ndarray:
+        """Beam angles in the sensor frame, radians (float64)."""
+        return self.angle_min + np.arange(self.ranges.size, dtype=np.float64) * self.angle_increment
+
+    def valid_mask(self) -> np.ndarray:
+        """Beams with a real return: range_min <= r <= range_max and r > 0.
+
+        r == 0 is excluded even when range_min == 0: many drivers use 0 for
+        "no echo", and a zero-length beam carries no geometry anyway.
+        """
+        r = self.ranges
+        return (r >= self.range_min) & (r <= self.range_max) & (r > 0)
+
+
+class Odometry2D(_PoseLike, _Model):
+    stamp: Finite = Field(gt=0, description=_STAMP)
+    x: Finite = Field(description="metres, odometry frame")
+    y: Finite = Field(description="metres, odometry frame")
+    theta: Finite = Field(description="radians, odometry frame")
+    covariance: Optional[Covariance] = Field(
+        None, description="3x3 [x, y, theta] covariance (m^2, rad^2); symmetric PSD"
+    )
+    vx: Optional[Finite] = Field(None, description="m/s, base_link")
+    vy: Optional[Finite] = Field(None, description="m/s, base_link")
+    omega: Optional[Finite] = Field(None, description="rad/s")
+
+
+class PoseEstimate2D(_PoseLike, _Model):
+    stamp: Finite = Field(gt=0, description=_STAMP)
+    x: Finite = Field(description="metres, in frame_id")
+    y: Finite = Field(description="metres, in frame_id")
+    theta: Finite = Field(description="radians, in frame_id")
+    covariance: Covariance = Field(description="3x3 [x, y, theta] covariance (m^2, rad^2); symmetric PSD")
+    frame_id: FrameName = "map"
+    child_frame_id: FrameName = "base_link"
+    source: Literal["fused", "graph", "odometry"] = Field(
+        description="graph: optimised keyframe; fused: graph + odometry since; odometry: no graph yet"
+    )
+
+
+class Trajectory2D(_Model):
+    robot: RobotName
+    frame_id: FrameName = "map"
+    stamps: Stamps = Field(description="seconds, float64, finite, non-decreasing")
+    poses: Poses = Field(description="(N, 3) float64 rows of [x m, y m, theta rad]")
+
+    @model_validator(mode="after")
+    def _check_lengths(self) -> "Trajectory2D":
+        if self.stamps.shape[0] != self.poses.shape[0]:
+            raise ValueError(f"{self.stamps.shape[0]} stamps but {self.poses.shape[0]} poses")
+        return self
+
+    def __len__(self) -> int:
+        return int(self.stamps.shape[0])
+
+
+class ScanAck(_Model):
+    seq: Count = Field(description="LaserScan2D.seq being acknowledged")
+    stamp: Finite = Field(gt=0, description="LaserScan2D.stamp being acknowledged, seconds")
+    accepted: bool = Field(description="False if the scan was dropped or rejected")
+    pose: Optional[PoseEstimate2D] = Field(None, description="estimate at the scan stamp, if any")
+    processing_ms: Finite = Field(ge=0, description="service-side processing time, milliseconds")
+
+
+_MAX_MESSAGE = 2000
+_MAX_KEY = 1024
+
+
+class ErrorReply(_Model):
+    code: CodeName = Field(description="machine-readable cause; see KNOWN_ERROR_CODES")
+    message: str = Field(max_length=_MAX_MESSAGE, description="human-readable detail")
+    key: str = Field("", max_length=_MAX_KEY, description="key expression the bad input arrived on")
+    stamp: Finite = Field(ge=0, description="wall-clock time the reply was generated, UNIX seconds")
+    seq: Optional[Count] = Field(None, description="seq of the offending scan, if known")
+
+    @classmethod
+    def make(cls, code: str, message: str, key: str = "", seq: Optional[int] = None) -> "ErrorReply":
+        """Build a reply now, truncating text that a peer may have made arbitrarily long."""
+        if len(message) > _MAX_MESSAGE:
+            message = message[: _MAX_MESSAGE - 3] + "..."
+        if len(key) > _MAX_KEY:
+            key = key[: _MAX_KEY - 3] + "..."
+        return cls(code=code, message=message, key=key, stamp=time.time(), seq=seq)
+
+    @classmethod
+    def from_exception(cls, exc: BaseException, key: str = "", seq: Optional[int] = None) -> "ErrorReply":
+        """ProtoErrors carry their own code; anything else is "internal"."""
+        return cls.make(getattr(exc, "code", "internal"), str(exc) or type(exc).__name__, key, seq)
+
+
+class RobotStatus(_Model):
+    name: RobotName
+    odom_received: Count = 0
+    odom_rejected: Count = 0
+    scans_received: Count = 0
+    scans_processed: Count = 0
+    scans_rejected: Count = 0
+    keyframes: Count = 0
+    loop_closures_accepted: Count = 0
+    loop_closures_rejected: Count = 0
+    queue_depth: Count = 0
+    last_stamp: Optional[Finite] = Field(None, description="stamp of the newest input, seconds")
+    errors_by_code: dict[CodeName, Count] = Field(default_factory=dict)
+
+
+class ServiceStatus(_Model):
+    version: str = Field(min_length=1, max_length=64)
+    uptime_s: Finite = Field(ge=0, description="seconds since service start")
+    robots: list[RobotStatus] = Field(default_factory=list)
+
+
+class PoseQuery(_Model):
+    stamp: Optional[Finite] = Field(None, gt=0, description="seconds; None = latest pose")
+
+    def to_parameters(self) -> str:
+        """Selector parameter string for a get(); repr() round-trips the float exactly."""
+        return "" if self.stamp is None else f"stamp={self.stamp!r}"
+
+
+def parse_pose_query(parameters: str) -> PoseQuery:
+    """Parse selector parameters ("stamp=976052883.08", "" = latest).
+
+    Accepts ';' (zenoh >= 0.10) and '&' as separators. Unknown or repeated
+    parameters raise ValidationFailed rather than being ignored: a typo like
+    "stmap=..." must not silently return the latest pose.
+    """
+    if not isinstance(parameters, str):
+        raise ValidationFailed(f"invalid PoseQuery: parameters must be str, got {type(parameters).__name__}")
+    fields: dict[str, str] = {}
+    for item in parameters.removeprefix("?").replace("&", ";").split(";"):
+        if not item:
+            continue
+        name, eq, value = item.partition("=")
+        if name.startswith("_"):  # zenoh-reserved (e.g. _time); not ours to judge
+            continue
+        if name != "stamp":
+            raise ValidationFailed(f"invalid PoseQuery: unknown parameter {name[:64]!r}", [(name[:64], "unknown parameter")])
+        if not eq or not value.strip():
+            raise ValidationFailed("invalid PoseQuery: stamp needs a value", [("stamp", "missing value")])
+        if name in fields:
+            raise ValidationFailed("invalid PoseQuery: stamp given twice", [("stamp", "repeated")])
+        fields[name] = value.strip()
+    try:
+        return PoseQuery.model_validate(fields)
+    except ValidationError as exc:
+        raise ValidationFailed.from_pydantic(exc, "PoseQuery") from None

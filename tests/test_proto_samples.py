@@ -1,0 +1,80 @@
+"""Valid sample messages shared by the proto tests (import from tests.test_proto_samples)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from proto import (
+    ErrorReply,
+    LaserScan2D,
+    Odometry2D,
+    Pose2D,
+    PoseEstimate2D,
+    PoseQuery,
+    RobotStatus,
+    ScanAck,
+    ServiceStatus,
+    Trajectory2D,
+)
+
+COV = np.array([[0.04, 0.001, 0.0], [0.001, 0.05, 0.002], [0.0, 0.002, 0.01]])
+
+
+def scan_kwargs(n: int = 1081, **over):
+    kw = dict(
+        stamp=976052883.08,
+        seq=7,
+        frame_id="front_laser",
+        mount=Pose2D(x=0.2, y=0.0, theta=0.01),
+        angle_min=-3 * np.pi / 4,
+        angle_increment=min(1.5 * np.pi / max(n - 1, 1), 0.01),
+        range_min=0.02,
+        range_max=30.0,
+        ranges=np.linspace(0.0, 40.0, n, dtype=np.float32),
+    )
+    kw.update(over)
+    return kw
+
+
+def pose_estimate(**over):
+    kw = dict(stamp=976052883.1, x=1.5, y=-2.0, theta=0.3, covariance=COV, source="fused")
+    kw.update(over)
+    return PoseEstimate2D(**kw)
+
+
+def samples() -> dict[str, object]:
+    """One or more instances of every model, keyed by a readable id."""
+    n = 500
+    t = np.linspace(100.0, 150.0, n)
+    return {
+        "pose2d": Pose2D(x=1.0, y=-2.5, theta=3.5),
+        "pose2d_default": Pose2D(),
+        "scan": LaserScan2D(**scan_kwargs()),
+        "scan_1beam": LaserScan2D(**scan_kwargs(n=1)),
+        "scan_reversed": LaserScan2D(**scan_kwargs(angle_min=2.3, angle_increment=-0.004)),
+        "odom_min": Odometry2D(stamp=1.5, x=0.0, y=0.0, theta=0.0),
+        "odom_full": Odometry2D(stamp=1.5, x=1.0, y=2.0, theta=-0.5, covariance=COV, vx=0.5, vy=0.0, omega=-0.1),
+        "pose_estimate": pose_estimate(),
+        "pose_estimate_graph": pose_estimate(source="graph", frame_id="map2", child_frame_id="base"),
+        "trajectory": Trajectory2D(robot="r1", stamps=t, poses=np.c_[np.cos(t), np.sin(t), t * 0.01]),
+        "trajectory_empty": Trajectory2D(robot="r1", stamps=[], poses=[]),
+        "ack": ScanAck(seq=7, stamp=976052883.08, accepted=True, pose=pose_estimate(), processing_ms=3.25),
+        "ack_rejected": ScanAck(seq=8, stamp=976052883.2, accepted=False, processing_ms=0.0),
+        "error": ErrorReply(code="time_backwards", message="odom stamp went back 0.2 s", key="zenloc/r1/odom", stamp=1.7e9, seq=None),
+        "error_seq": ErrorReply(code="validation", message="x" * 2000, key="zenloc/r1/scan/front", stamp=1.7e9, seq=12),
+        "robot_status": RobotStatus(name="r1", scans_received=10, scans_processed=9, last_stamp=12.5, errors_by_code={"decode": 1}),
+        "service_status": ServiceStatus(
+            version="0.1.0",
+            uptime_s=12.5,
+            robots=[RobotStatus(name="r1", keyframes=4), RobotStatus(name="r2", queue_depth=3)],
+        ),
+        "service_status_empty": ServiceStatus(version="0.1.0", uptime_s=0.0),
+        "pose_query": PoseQuery(stamp=976052883.08),
+        "pose_query_latest": PoseQuery(),
+    }
+
+
+def test_samples_cover_every_wire_type():
+    from proto import TYPE_IDS
+
+    assert {type(m) for m in samples().values()} == set(TYPE_IDS)
