@@ -277,6 +277,12 @@ class LaserScan2D(_Model):
         description="metres, float32, 1..MAX_BEAMS beams, finite and >= 0; values "
         "outside [range_min, range_max] mean 'no return'"
     )
+    odom: Optional[Pose2D] = Field(
+        None,
+        description="robot odometry pose at this scan's stamp, when the driver knows it "
+        "(CARMEN FLASER/ROBOTLASER1 lines, a tf lookup); otherwise the service interpolates "
+        "the odometry stream",
+    )
 
     @field_validator("angle_increment")
     @classmethod
