@@ -1,0 +1,50 @@
+"""The pipeline without transport, on a CARMEN log: accuracy and time per scan.
+
+    .venv/bin/python benchmarks/offline_pipeline.py intel [--seconds N]
+Useful to tune matching; the end-to-end benchmark (zenoh path) is bench_carmen.py.
+"""
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from frontends.scan2d import ranges_to_points  # noqa: E402
+from service.carmen import OdomRecord, read_carmen  # noqa: E402
+from service.metrics import load_relations, relation_error  # noqa: E402
+from service.pipeline import RobotPipeline  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
+
+ap = argparse.ArgumentParser()
+ap.add_argument("log", default="intel", nargs="?")
+ap.add_argument("--seconds", type=float, default=None)
+args = ap.parse_args()
+log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
+rel = load_relations(DATA / f"{args.log}.relations")
+pipe = RobotPipeline("bench")
+written = []
+t = time.perf_counter()
+for r in log.records:
+    if isinstance(r, OdomRecord):
+        pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+    else:
+        pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
+                               pipe.config.laser.max_range)
+        pipe.add_scan(r.stamp, pts, r.odom)
+        written.append(r.stamp_written)
+dt = time.perf_counter() - t
+_, poses = pipe.trajectory()
+st = np.asarray(written)
+if args.seconds is not None:
+    keep = (rel[:, 0] <= st.max()) & (rel[:, 1] <= st.max()) & (rel[:, 0] >= st.min()) & (rel[:, 1] >= st.min())
+    rel = rel[keep]
+e = relation_error(st, poses, rel)
+print(f"{args.log}: {len(st)} scans, {len(pipe.graph)} keyframes, loops {pipe.loops_accepted} accepted "
+      f"{pipe.loops_rejected} rejected, fallbacks {pipe.frontend.fallbacks}")
+print(f"  wall {dt:.1f} s for {log.duration:.0f} s of data ({log.duration / dt:.1f}x real time), "
+      f"{1e3 * dt / len(st):.2f} ms/scan, peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+print(f"  relations: {e.row()}")

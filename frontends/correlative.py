@@ -1,0 +1,104 @@
+"""Correlative scan matching (Olson 2009): an exhaustive search over a window.
+
+The reference becomes a likelihood grid (Gaussian of the distance to the
+nearest reference point); every candidate rotation and translation in the
+window is scored at once by table look-ups. It finds a match from a guess that
+is far off (loop closure after drift), which ICP alone cannot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.ndimage import distance_transform_edt
+
+
+class CorrelativeConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    coarse_resolution: float = Field(0.10, gt=0, description="grid cell of the wide search (m)")
+    coarse_sigma: float = Field(0.12, gt=0, description="likelihood width of the wide search (m)")
+    fine_resolution: float = Field(0.03, gt=0, description="grid cell of the refinement (m)")
+    fine_sigma: float = Field(0.05, gt=0)
+    window_xy: float = Field(1.0, gt=0, description="search half-width (m)")
+    window_theta: float = Field(np.radians(20.0), gt=0, description="search half-width (rad)")
+    coarse_step_theta: float = Field(np.radians(1.5), gt=0)
+    fine_step_theta: float = Field(np.radians(0.25), gt=0)
+    coarse_points: int = Field(60, ge=10, description="scan points used in the wide search")
+    fine_points: int = Field(180, ge=10)
+
+
+@dataclass(frozen=True)
+class LikelihoodGrid:
+    origin: np.ndarray   # world coordinates of cell (0, 0)
+    resolution: float
+    table: np.ndarray    # (H, W) float32 in [0, 1]
+
+    @classmethod
+    def build(cls, points: np.ndarray, resolution: float, sigma: float, margin: float) -> "LikelihoodGrid":
+        lo = points.min(axis=0) - margin
+        hi = points.max(axis=0) + margin
+        shape = np.ceil((hi - lo) / resolution).astype(int) + 1
+        occ = np.ones(shape[::-1], dtype=bool)   # rows = y, cols = x
+        cells = np.floor((points - lo) / resolution).astype(int)
+        occ[cells[:, 1], cells[:, 0]] = False
+        dist = distance_transform_edt(occ) * resolution
+        table = np.exp(-0.5 * (dist / sigma) ** 2).astype(np.float32)
+        return cls(lo, resolution, table)
+
+
+@dataclass(frozen=True)
+class CorrelativeResult:
+    pose: np.ndarray
+    score: float        # mean likelihood of the scan points at the best pose, in [0, 1]
+
+
+class CorrelativeMatcher:
+    """Coarse-to-fine: a wide search on a coarse grid, then a narrow one on a fine grid."""
+
+    name = "correlative"
+
+    def __init__(self, config: CorrelativeConfig | None = None):
+        self.config = config or CorrelativeConfig()
+
+    def grids(self, reference_points: np.ndarray) -> tuple[LikelihoodGrid, LikelihoodGrid]:
+        c = self.config
+        margin = c.window_xy + 1.0
+        return (LikelihoodGrid.build(reference_points, c.coarse_resolution, c.coarse_sigma, margin),
+                LikelihoodGrid.build(reference_points, c.fine_resolution, c.fine_sigma, margin))
+
+    def match(self, grids: tuple[LikelihoodGrid, LikelihoodGrid], points: np.ndarray, guess) -> CorrelativeResult:
+        c = self.config
+        coarse, fine = grids
+        pose, _ = _search(coarse, _subsample(points, c.coarse_points), np.asarray(guess, float),
+                          c.window_xy, c.window_theta, c.coarse_step_theta)
+        # The fine search covers one coarse cell and one coarse angle step around the best.
+        return CorrelativeResult(*_search(fine, _subsample(points, c.fine_points), pose,
+                                          c.coarse_resolution, c.coarse_step_theta, c.fine_step_theta))
+
+
+def _subsample(points: np.ndarray, n: int) -> np.ndarray:
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(int)]
+
+
+def _search(grid: LikelihoodGrid, points: np.ndarray, guess: np.ndarray, window_xy: float,
+            window_theta: float, step_theta: float) -> tuple[np.ndarray, float]:
+    """Best pose in the window and its score (mean likelihood of the points)."""
+    thetas = guess[2] + np.arange(-window_theta, window_theta + 1e-9, step_theta)
+    cos, sin = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    rx = (cos * points[:, 0] - sin * points[:, 1] + guess[0] - grid.origin[0]) / grid.resolution
+    ry = (sin * points[:, 0] + cos * points[:, 1] + guess[1] - grid.origin[1]) / grid.resolution
+    steps = int(np.ceil(window_xy / grid.resolution))
+    offs = np.arange(-steps, steps + 1)
+    h, w = grid.table.shape
+    # Cells as flat indices; clipping is harmless: the grid's margin is empty.
+    cx = np.clip(np.floor(rx).astype(np.int64)[:, None, :] + offs[None, :, None], 0, w - 1)   # (A, X, n)
+    cy = np.clip(np.floor(ry).astype(np.int64)[:, None, :] + offs[None, :, None], 0, h - 1)   # (A, Y, n)
+    flat = cy[:, None, :, :] * w + cx[:, :, None, :]                                          # (A, X, Y, n)
+    scores = grid.table.ravel()[flat].mean(axis=-1)
+    a, ix, iy = np.unravel_index(np.argmax(scores), scores.shape)
+    pose = np.array([guess[0] + offs[ix] * grid.resolution, guess[1] + offs[iy] * grid.resolution, thetas[a]])
+    return pose, float(scores[a, ix, iy])

@@ -1,0 +1,133 @@
+"""Point-to-line ICP against a reference of points with normals (scipy KD-tree).
+
+Gauss-Newton on (x, y, theta) with a shrinking correspondence distance and
+Huber weights. The covariance comes from the match itself: the Hessian of the
+point-to-line residuals scaled by their observed variance, so a corridor gives a
+large variance along the corridor and a cluttered room a small one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from .se2 import wrap
+
+
+class ICPConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    max_iterations: int = Field(30, ge=1)
+    max_correspondence: float = Field(0.5, gt=0, description="initial gate (m)")
+    min_correspondence: float = Field(0.1, gt=0, description="final gate (m)")
+    huber: float = Field(0.03, gt=0, description="Huber threshold on point-to-line residual (m)")
+    tolerance_xy: float = Field(1e-4, gt=0)
+    tolerance_theta: float = Field(1e-5, gt=0)
+    min_inliers: int = Field(20, ge=3)
+    # Laser errors of neighbouring beams are correlated and the map is not exact,
+    # so the Hessian alone is optimistic; these make it honest.
+    covariance_scale: float = Field(3.0, gt=0)
+    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What a scan is matched against: points, normals and weights in one frame."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    weights: np.ndarray
+    tree: cKDTree
+
+    @classmethod
+    def build(cls, points, normals, weights) -> "Reference":
+        return cls(points, normals, weights, cKDTree(points))
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    pose: np.ndarray          # (x, y, theta) of the scan in the reference frame
+    covariance: np.ndarray    # 3x3 in the scan's local tangent (gtsam Pose2 convention)
+    inliers: int
+    points: int
+    rmse: float
+    iterations: int
+    converged: bool
+    matcher: str = "icp"
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / max(self.points, 1)
+
+
+class PointToLineICP:
+    name = "icp"
+
+    def __init__(self, config: ICPConfig | None = None):
+        self.config = config or ICPConfig()
+
+    def match(self, reference: Reference, points: np.ndarray, guess, point_weights=None) -> MatchResult:
+        cfg = self.config
+        pose = np.array(guess, dtype=float)
+        n = len(points)
+        pw = np.ones(n) if point_weights is None else np.asarray(point_weights, float)
+        converged = False
+        it = 0
+        gates = np.geomspace(cfg.max_correspondence, cfg.min_correspondence, max(cfg.max_iterations // 2, 1))
+        for it in range(1, cfg.max_iterations + 1):
+            gate = gates[min(it - 1, len(gates) - 1)]
+            J, r, w, _ = self._linearize(reference, points, pose, gate, pw)
+            if len(r) < cfg.min_inliers:
+                break
+            H = (J * w[:, None]).T @ J
+            g = (J * w[:, None]).T @ r
+            try:
+                delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+            except np.linalg.LinAlgError:
+                break
+            pose[:2] += delta[:2]
+            pose[2] = wrap(pose[2] + delta[2])
+            small = np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta
+            if small and gate <= cfg.min_correspondence * 1.0001:
+                converged = True
+                break
+        J, r, w, _ = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
+        m = len(r)
+        if m < cfg.min_inliers:
+            return MatchResult(pose, np.diag([1e2, 1e2, 1e1]), m, n, float("inf"), it, False)
+        H = (J * w[:, None]).T @ J
+        sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
+        sigma2 = max(sigma2, 1e-6)  # never trust a match beyond a millimetre
+        try:
+            cov_world = sigma2 * np.linalg.inv(H) * cfg.covariance_scale
+        except np.linalg.LinAlgError:
+            cov_world = np.diag([1e2, 1e2, 1e1])
+        # World-additive (x, y, theta) -> local tangent: rotate the xy block by R^T.
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        B = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov = B @ cov_world @ B.T + np.diag(cfg.covariance_floor)
+        cov = 0.5 * (cov + cov.T)
+        rmse = float(np.sqrt((r * r).mean()))
+        return MatchResult(pose, cov, m, n, rmse, it, converged)
+
+    def _linearize(self, ref: Reference, points, pose, gate, pw):
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        px = c * points[:, 0] - s * points[:, 1]
+        py = s * points[:, 0] + c * points[:, 1]
+        q = np.column_stack([px + pose[0], py + pose[1]])
+        dist, idx = ref.tree.query(q, k=1, distance_upper_bound=gate)
+        ok = np.isfinite(dist)
+        idx = idx[ok]
+        nrm = ref.normals[idx]
+        d = q[ok] - ref.points[idx]
+        r = (nrm * d).sum(axis=1)
+        J = np.column_stack([nrm[:, 0], nrm[:, 1], -nrm[:, 0] * py[ok] + nrm[:, 1] * px[ok]])
+        a = np.abs(r)
+        huber = np.where(a <= self.config.huber, 1.0, self.config.huber / np.maximum(a, 1e-12))
+        w = huber * ref.weights[idx] * pw[ok]
+        return J, r, w, ok

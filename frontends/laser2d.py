@@ -1,0 +1,148 @@
+"""The 2D laser frontend: scan-to-local-map matching with keyframes.
+
+Like Cartographer's local SLAM, it keeps its own drifting "local" frame: each
+scan is matched against the last keyframes placed in that frame, so the
+frontend never waits for, nor jumps with, the global optimizer. Out come, per
+scan, its pose relative to the current keyframe and, when a new keyframe is
+made, the relative-pose factor linking it to the previous one.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .factors import RelativePoseFactor
+from .icp2d import ICPConfig, MatchResult, PointToLineICP, Reference
+from .scan2d import ScanPoints, make_scan_points
+from .se2 import between, compose, rotate_vectors, transform_points
+
+
+class Laser2DConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    matcher: str = Field("icp", description="scan matcher for local matching")
+    keyframe_distance: float = Field(0.25, gt=0, description="m moved before a new keyframe")
+    keyframe_angle: float = Field(0.17, gt=0, description="rad turned before a new keyframe")
+    local_map_keyframes: int = Field(15, ge=1)
+    max_range: float = Field(40.0, gt=0, description="beams beyond this are ignored (m)")
+    min_points: int = Field(30, ge=3)
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1)
+    normal_neighbours: int = Field(7, ge=3)
+    normal_radius: float = Field(0.5, gt=0)
+    # Odometry noise for scans the matcher could not place (per metre / per radian).
+    odometry_fallback_sigma: tuple[float, float] = (0.2, 0.2)
+    icp: ICPConfig = ICPConfig()
+
+
+@dataclass
+class Keyframe:
+    key: int
+    stamp: float
+    local_pose: np.ndarray
+    scan: ScanPoints
+
+
+@dataclass(frozen=True)
+class FrontendResult:
+    stamp: float
+    anchor: int                  # keyframe this scan's pose is expressed in
+    relative: np.ndarray         # scan pose in the anchor keyframe's frame
+    covariance: np.ndarray       # of ``relative`` (anchor held fixed)
+    local_pose: np.ndarray
+    match: MatchResult | None    # None for the first scan or an unmatched one
+    new_keyframe: Keyframe | None
+    factor: RelativePoseFactor | None  # previous keyframe -> new keyframe
+
+
+def odometry_covariance(delta, sigma_per_m: float, sigma_per_rad: float) -> np.ndarray:
+    """A plain proportional odometry model for a relative motion delta."""
+    d = float(np.hypot(delta[0], delta[1]))
+    a = abs(float(delta[2]))
+    st = sigma_per_m * d + 0.02 * a + 0.01
+    sr = sigma_per_rad * a + 0.01 * d + np.radians(0.5)
+    return np.diag([st * st, st * st, sr * sr])
+
+
+def make_matcher(name: str, icp: ICPConfig):
+    if name == "icp":
+        return PointToLineICP(icp)
+    raise ValueError(f"unknown 2D matcher {name!r}; available: icp")
+
+
+class Laser2DFrontend:
+    def __init__(self, config: Laser2DConfig | None = None):
+        self.config = config or Laser2DConfig()
+        self.matcher = make_matcher(self.config.matcher, self.config.icp)
+        self.keyframes: deque[Keyframe] = deque(maxlen=self.config.local_map_keyframes)
+        self._reference: Reference | None = None
+        self._next_key = 0
+        self._last_local: np.ndarray | None = None
+        self._last_odom: np.ndarray | None = None
+        self.matched = 0
+        self.fallbacks = 0
+
+    @property
+    def anchor(self) -> Keyframe | None:
+        return self.keyframes[-1] if self.keyframes else None
+
+    def process(self, points: np.ndarray, odom_pose, stamp: float) -> FrontendResult:
+        """Place one scan (points in base_link) given the odometry pose at its stamp."""
+        cfg = self.config
+        odom_pose = np.asarray(odom_pose, float)
+        if self.anchor is None:
+            if len(points) < cfg.min_points:
+                raise ValueError(f"first scan has {len(points)} valid points, need {cfg.min_points}")
+            self._last_local, self._last_odom = odom_pose.copy(), odom_pose
+            kf = self._add_keyframe(stamp, odom_pose, points)
+            return FrontendResult(stamp, kf.key, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]),
+                                  odom_pose.copy(), None, kf, None)
+
+        motion = between(self._last_odom, odom_pose)
+        guess = compose(self._last_local, motion)
+        match = None
+        if len(points) >= cfg.min_points:
+            match = self.matcher.match(self._reference, points, guess)
+            if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):
+                match = None
+        anchor = self.anchor
+        if match is not None:
+            local = match.pose
+            cov = match.covariance
+            self.matched += 1
+        else:
+            local = guess
+            rel_prev = between(anchor.local_pose, guess)
+            cov = odometry_covariance(rel_prev, *cfg.odometry_fallback_sigma)
+            self.fallbacks += 1
+        self._last_local, self._last_odom = local, odom_pose
+        relative = between(anchor.local_pose, local)
+
+        moved = np.hypot(relative[0], relative[1]) >= cfg.keyframe_distance
+        turned = abs(relative[2]) >= cfg.keyframe_angle
+        if match is not None and (moved or turned):
+            kf = self._add_keyframe(stamp, local, points)
+            factor = RelativePoseFactor(anchor.key, kf.key, relative, cov, "scan", source=match.matcher)
+            return FrontendResult(stamp, kf.key, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]),
+                                  local, match, kf, factor)
+        return FrontendResult(stamp, anchor.key, relative, cov, local, match, None, None)
+
+    def _add_keyframe(self, stamp: float, local_pose, points) -> Keyframe:
+        cfg = self.config
+        scan = make_scan_points(points, cfg.normal_neighbours, cfg.normal_radius)
+        kf = Keyframe(self._next_key, stamp, np.asarray(local_pose, float), scan)
+        self._next_key += 1
+        self.keyframes.append(kf)
+        self._reference = build_reference(
+            [(k.local_pose, k.scan) for k in self.keyframes])
+        return kf
+
+
+def build_reference(posed_scans) -> Reference:
+    """Merge scans placed at poses into one matching reference."""
+    pts = np.concatenate([transform_points(p, s.points) for p, s in posed_scans])
+    nrm = np.concatenate([rotate_vectors(p[2], s.normals) for p, s in posed_scans])
+    w = np.concatenate([s.weights for _, s in posed_scans])
+    return Reference.build(pts, nrm, w)

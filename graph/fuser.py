@@ -1,0 +1,102 @@
+"""The published pose: an EKF at odometry rate, corrected by the graph.
+
+State (x, y, theta) in the map frame. Odometry drives the prediction (filterpy's
+predict is linear, so the motion is composed here and only the covariance is
+propagated by the filter's F and Q). Graph estimates of scan poses correct it;
+a correction whose Mahalanobis distance exceeds the gate is not thrown away:
+the pose slides toward it by a bounded step per correction, so a loop closure
+moves the published pose over a few scans instead of in one jump.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from pydantic import BaseModel, ConfigDict, Field
+
+from frontends.se2 import between, compose, wrap
+
+
+class FuserConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    gate_chi2: float = Field(11.34, gt=0, description="chi-square(3) at 99 %")
+    trans_noise_per_m: float = Field(0.1, gt=0)
+    rot_noise_per_rad: float = Field(0.1, gt=0)
+    rot_noise_per_m: float = Field(0.02, ge=0)
+    floor_sigma: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    slide_xy: float = Field(0.05, gt=0, description="largest step of a gated correction (m)")
+    slide_theta: float = Field(0.02, gt=0, description="largest step of a gated correction (rad)")
+
+
+class PoseFuser:
+    def __init__(self, config: FuserConfig | None = None):
+        self.config = config or FuserConfig()
+        self.ekf = ExtendedKalmanFilter(dim_x=3, dim_z=3)
+        self.ekf.x = np.zeros(3)
+        self.ekf.P = np.diag([1e6, 1e6, 1e2])
+        self.initialized = False
+        self.stamp: float | None = None
+        self.odom: np.ndarray | None = None
+        self.softened = 0
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.ekf.x.copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.ekf.P.copy()
+
+    def predict(self, odom_pose, stamp: float) -> None:
+        odom_pose = np.asarray(odom_pose, float)
+        if self.odom is not None:
+            delta = between(self.odom, odom_pose)
+            th = float(self.ekf.x[2])
+            c, s = np.cos(th), np.sin(th)
+            F = np.array([[1, 0, -s * delta[0] - c * delta[1]],
+                          [0, 1, c * delta[0] - s * delta[1]],
+                          [0, 0, 1]])
+            G = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+            cfg = self.config
+            d, a = float(np.hypot(delta[0], delta[1])), abs(float(delta[2]))
+            st = cfg.trans_noise_per_m * d
+            sr = cfg.rot_noise_per_rad * a + cfg.rot_noise_per_m * d
+            Q = G @ np.diag([st * st, st * st, sr * sr]) @ G.T + np.diag(np.square(cfg.floor_sigma)) * 1e-2
+            self.ekf.F, self.ekf.Q = F, Q
+            x_new = compose(self.ekf.x, delta)
+            self.ekf.predict()              # P <- F P F^T + Q (x is overwritten below)
+            self.ekf.x = x_new
+        self.odom, self.stamp = odom_pose, stamp
+
+    def correct(self, pose, cov, odom_at_pose=None) -> bool:
+        """Blend a graph pose (taken when odometry read odom_at_pose). False if it was gated."""
+        z = np.asarray(pose, float)
+        R = np.asarray(cov, float)
+        if odom_at_pose is not None and self.odom is not None:
+            # Carry the measurement forward to the filter's time along odometry.
+            z = compose(z, between(odom_at_pose, self.odom))
+        if not self.initialized:
+            self.ekf.x = z.copy()
+            self.ekf.P = R + np.diag(np.square(self.config.floor_sigma))
+            self.initialized = True
+            return True
+        y = z - self.ekf.x
+        y[2] = wrap(y[2])
+        S = self.ekf.P + R
+        d2 = float(y @ np.linalg.solve(S, y))
+        accepted = d2 <= self.config.gate_chi2
+        if not accepted:
+            # The graph moved (a loop closed) or the filter is off: slide toward the
+            # graph by a bounded step per correction instead of jumping, whatever P is.
+            cfg = self.config
+            scale = min(1.0, max(np.sqrt(cfg.gate_chi2 / d2),
+                                 min(cfg.slide_xy / max(np.hypot(y[0], y[1]), 1e-9),
+                                     cfg.slide_theta / max(abs(y[2]), 1e-9))))
+            self.ekf.x = self.ekf.x + scale * y
+            self.ekf.x[2] = wrap(self.ekf.x[2])
+            self.softened += 1
+            return False
+        self.ekf.update(z, HJacobian=lambda x: np.eye(3), Hx=lambda x: x, R=R,
+                        residual=lambda a, b: np.array([a[0] - b[0], a[1] - b[1], wrap(a[2] - b[2])]))
+        self.ekf.x[2] = wrap(self.ekf.x[2])
+        return accepted

@@ -1,0 +1,56 @@
+import gtsam
+import numpy as np
+
+from frontends.factors import RelativePoseFactor
+from frontends.se2 import between, compose
+from graph.pose_graph import PoseGraph2D
+
+
+def _square(n_side=20, step=0.5):
+    poses = [np.zeros(3)]
+    for k in range(4 * n_side):
+        turn = np.pi / 2 if (k + 1) % n_side == 0 else 0.0
+        poses.append(compose(poses[-1], [step, 0.0, turn]))
+    return np.array(poses)
+
+
+def test_loop_closure_pulls_a_drifted_square_back():
+    truth = _square()
+    rng = np.random.default_rng(3)
+    cov = np.diag([0.02**2, 0.02**2, np.radians(1.0) ** 2])
+    g = PoseGraph2D()
+    est = truth[0].copy()
+    for k in range(len(truth)):
+        if k == 0:
+            g.add_keyframe(0, 0.0, truth[0])
+        else:
+            d = between(truth[k - 1], truth[k]) + rng.normal(0, [0.02, 0.02, np.radians(1.0)])
+            est = compose(est, d)
+            g.add_keyframe(k, float(k), est, [RelativePoseFactor(k - 1, k, d, cov)])
+        g.add_scan(float(k), k, np.zeros(3))
+    drifted = np.hypot(*(g.poses()[-1, :2] - truth[-1, :2]))
+    last = len(truth) - 1
+    g.add_factors([RelativePoseFactor(0, last, between(truth[0], truth[last]),
+                                      np.diag([1e-4, 1e-4, 1e-5]), "loop", robust=True)])
+    closed = np.hypot(*(g.poses()[-1, :2] - truth[-1, :2]))
+    assert closed < 0.2 * drifted and closed < 0.05
+    stamps, traj = g.trajectory()
+    assert len(stamps) == len(truth) and traj.shape == (len(truth), 3)
+    # iSAM2 agrees with a batch optimization of the same graph.
+    batch_graph = gtsam.NonlinearFactorGraph()
+    for i in range(g.isam.getFactorsUnsafe().size()):
+        f = g.isam.getFactorsUnsafe().at(i)
+        if f is not None:
+            batch_graph.add(f)
+    batch = gtsam.LevenbergMarquardtOptimizer(batch_graph, g.isam.calculateEstimate()).optimize()
+    diff = gtsam.utilities.extractPose2(batch) - g.poses()
+    assert np.abs(diff[:, :2]).max() < 1e-3
+
+
+def test_non_keyframe_scans_follow_their_keyframe():
+    g = PoseGraph2D()
+    g.add_keyframe(0, 0.0, [1.0, 2.0, np.pi / 2])
+    g.add_scan(0.0, 0, np.zeros(3))
+    g.add_scan(0.1, 0, [1.0, 0.0, 0.0])
+    _, traj = g.trajectory()
+    assert np.allclose(traj[1], [1.0, 3.0, np.pi / 2])
