@@ -19,14 +19,10 @@ class CorrelativeConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     coarse_resolution: float = Field(0.10, gt=0, description="grid cell of the wide search (m)")
     coarse_sigma: float = Field(0.12, gt=0, description="likelihood width of the wide search (m)")
-    fine_resolution: float = Field(0.03, gt=0, description="grid cell of the refinement (m)")
-    fine_sigma: float = Field(0.05, gt=0)
     window_xy: float = Field(1.0, gt=0, description="search half-width (m)")
     window_theta: float = Field(np.radians(20.0), gt=0, description="search half-width (rad)")
     coarse_step_theta: float = Field(np.radians(1.5), gt=0)
-    fine_step_theta: float = Field(np.radians(0.25), gt=0)
     coarse_points: int = Field(60, ge=10, description="scan points used in the wide search")
-    fine_points: int = Field(180, ge=10)
 
 
 @dataclass(frozen=True)
@@ -55,27 +51,21 @@ class CorrelativeResult:
 
 
 class CorrelativeMatcher:
-    """Coarse-to-fine: a wide search on a coarse grid, then a narrow one on a fine grid."""
+    """A wide search on a coarse grid; its cell (0.1 m, 1.5 deg) is within ICP's reach."""
 
     name = "correlative"
 
     def __init__(self, config: CorrelativeConfig | None = None):
         self.config = config or CorrelativeConfig()
 
-    def grids(self, reference_points: np.ndarray) -> tuple[LikelihoodGrid, LikelihoodGrid]:
+    def grid(self, reference_points: np.ndarray) -> LikelihoodGrid:
         c = self.config
-        margin = c.window_xy + 1.0
-        return (LikelihoodGrid.build(reference_points, c.coarse_resolution, c.coarse_sigma, margin),
-                LikelihoodGrid.build(reference_points, c.fine_resolution, c.fine_sigma, margin))
+        return LikelihoodGrid.build(reference_points, c.coarse_resolution, c.coarse_sigma, c.window_xy + 1.0)
 
-    def match(self, grids: tuple[LikelihoodGrid, LikelihoodGrid], points: np.ndarray, guess) -> CorrelativeResult:
+    def match(self, grid: LikelihoodGrid, points: np.ndarray, guess) -> CorrelativeResult:
         c = self.config
-        coarse, fine = grids
-        pose, _ = _search(coarse, _subsample(points, c.coarse_points), np.asarray(guess, float),
-                          c.window_xy, c.window_theta, c.coarse_step_theta)
-        # The fine search covers one coarse cell and one coarse angle step around the best.
-        return CorrelativeResult(*_search(fine, _subsample(points, c.fine_points), pose,
-                                          c.coarse_resolution, c.coarse_step_theta, c.fine_step_theta))
+        return CorrelativeResult(*_search(grid, _subsample(points, c.coarse_points), np.asarray(guess, float),
+                                          c.window_xy, c.window_theta, c.coarse_step_theta))
 
 
 def _subsample(points: np.ndarray, n: int) -> np.ndarray:

@@ -20,15 +20,20 @@ from .se2 import wrap
 class ICPConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     max_iterations: int = Field(30, ge=1)
+    gate_levels: int = Field(3, ge=1, description="correspondence gates from max to min")
     max_correspondence: float = Field(0.5, gt=0, description="initial gate (m)")
     min_correspondence: float = Field(0.1, gt=0, description="final gate (m)")
     huber: float = Field(0.03, gt=0, description="Huber threshold on point-to-line residual (m)")
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(1e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    # Laser errors of neighbouring beams are correlated and the map is not exact,
-    # so the Hessian alone is optimistic; these make it honest.
-    covariance_scale: float = Field(3.0, gt=0)
+    # Residuals of neighbouring beams are not independent (the wall's texture, the
+    # reference's own noise, beam discretization): on the Intel and FR079
+    # ground-truth relations the bare Hessian is 50-300x overconfident, and the
+    # error does not shrink with the beam count. So the Hessian gives the shape
+    # (a corridor stays degenerate) and the match counts as this many
+    # independent residuals (calibrated in tests/test_covariance_realdata.py).
+    effective_points: float = Field(4.0, gt=0)
     covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
 
 
@@ -71,31 +76,54 @@ class PointToLineICP:
     def __init__(self, config: ICPConfig | None = None):
         self.config = config or ICPConfig()
 
-    def match(self, reference: Reference, points: np.ndarray, guess, point_weights=None) -> MatchResult:
+    def match(self, reference: Reference, points: np.ndarray, guess, point_weights=None,
+              prior_covariance=None) -> MatchResult:
+        """Match points (scan frame) to the reference, starting from guess.
+
+        prior_covariance (world-additive x, y, theta) makes the guess a soft prior,
+        which holds the pose where the scan alone is degenerate (a corridor's
+        length); the returned covariance is the scan's own, without the prior, so
+        a graph that also has the odometry factor does not count it twice.
+        """
         cfg = self.config
         pose = np.array(guess, dtype=float)
+        start = pose.copy()
+        prior_info = None if prior_covariance is None else np.linalg.inv(np.asarray(prior_covariance, float))
         n = len(points)
         pw = np.ones(n) if point_weights is None else np.asarray(point_weights, float)
         converged = False
         it = 0
-        gates = np.geomspace(cfg.max_correspondence, cfg.min_correspondence, max(cfg.max_iterations // 2, 1))
-        for it in range(1, cfg.max_iterations + 1):
-            gate = gates[min(it - 1, len(gates) - 1)]
+        # Coarse-to-fine gates: iterate at a gate until the update is small, then
+        # tighten; a good guess needs a few iterations per level, not a fixed count.
+        levels = list(np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels))
+        level = 0
+        while it < cfg.max_iterations:
+            it += 1
+            gate = levels[level]
             J, r, w, _ = self._linearize(reference, points, pose, gate, pw)
-            if len(r) < cfg.min_inliers:
+            if len(r) < cfg.min_inliers or w.sum() <= 1e-9:
                 break
             H = (J * w[:, None]).T @ J
             g = (J * w[:, None]).T @ r
+            if prior_info is not None:
+                # Scan information in the units of the final covariance, plus the prior.
+                info = max(1.0, w.sum() / cfg.effective_points) * max(float((w * r * r).sum() / w.sum()), 1e-6)
+                off = pose - start
+                off[2] = wrap(off[2])
+                H = H / info + prior_info
+                g = g / info + prior_info @ off
             try:
                 delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
             except np.linalg.LinAlgError:
                 break
             pose[:2] += delta[:2]
             pose[2] = wrap(pose[2] + delta[2])
-            small = np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta
-            if small and gate <= cfg.min_correspondence * 1.0001:
-                converged = True
-                break
+            scale = 1.0 if level == len(levels) - 1 else 10.0
+            if np.hypot(delta[0], delta[1]) < cfg.tolerance_xy * scale and abs(delta[2]) < cfg.tolerance_theta * scale:
+                if level == len(levels) - 1:
+                    converged = True
+                    break
+                level += 1
         J, r, w, _ = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
         m = len(r)
         if m < cfg.min_inliers:
@@ -104,7 +132,7 @@ class PointToLineICP:
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
         sigma2 = max(sigma2, 1e-6)  # never trust a match beyond a millimetre
         try:
-            cov_world = sigma2 * np.linalg.inv(H) * cfg.covariance_scale
+            cov_world = sigma2 * np.linalg.inv(H) * max(1.0, w.sum() / cfg.effective_points)
         except np.linalg.LinAlgError:
             cov_world = np.diag([1e2, 1e2, 1e1])
         # World-additive (x, y, theta) -> local tangent: rotate the xy block by R^T.

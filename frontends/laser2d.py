@@ -29,11 +29,14 @@ class Laser2DConfig(BaseModel):
     local_map_keyframes: int = Field(15, ge=1)
     max_range: float = Field(40.0, gt=0, description="beams beyond this are ignored (m)")
     min_points: int = Field(30, ge=3)
-    min_inlier_ratio: float = Field(0.3, ge=0, le=1)
+    min_inlier_ratio: float = Field(0.25, ge=0, le=1, description="below: the match is not used")
+    novel_inlier_ratio: float = Field(0.6, ge=0, le=1, description="below: the scan is a keyframe sooner")
     normal_neighbours: int = Field(7, ge=3)
     normal_radius: float = Field(0.5, gt=0)
     # Odometry noise for scans the matcher could not place (per metre / per radian).
     odometry_fallback_sigma: tuple[float, float] = (0.2, 0.2)
+    # Odometry between consecutive scans as the matcher's prior (per metre / per radian).
+    odometry_prior_sigma: tuple[float, float] = (0.2, 0.2)
     icp: ICPConfig = ICPConfig()
 
 
@@ -104,7 +107,11 @@ class Laser2DFrontend:
         guess = compose(self._last_local, motion)
         match = None
         if len(points) >= cfg.min_points:
-            match = self.matcher.match(self._reference, points, guess)
+            # Odometry since the last scan as a soft prior (world-additive covariance).
+            c, s = np.cos(guess[2]), np.sin(guess[2])
+            B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
+            match = self.matcher.match(self._reference, points, guess, prior_covariance=prior)
             if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):
                 match = None
         anchor = self.anchor
@@ -120,11 +127,18 @@ class Laser2DFrontend:
         self._last_local, self._last_odom = local, odom_pose
         relative = between(anchor.local_pose, local)
 
-        moved = np.hypot(relative[0], relative[1]) >= cfg.keyframe_distance
+        dist = np.hypot(relative[0], relative[1])
+        moved = dist >= cfg.keyframe_distance
         turned = abs(relative[2]) >= cfg.keyframe_angle
-        if match is not None and (moved or turned):
+        # A scan the map explains poorly (a door opened, a new room) is new
+        # information: keep it sooner, so the local map follows the robot.
+        novel = match is not None and match.inlier_ratio < cfg.novel_inlier_ratio and dist >= cfg.keyframe_distance / 2
+        if moved or turned or novel:
             kf = self._add_keyframe(stamp, local, points)
-            factor = RelativePoseFactor(anchor.key, kf.key, relative, cov, "scan", source=match.matcher)
+            if match is not None:
+                factor = RelativePoseFactor(anchor.key, kf.key, relative, cov, "scan", source=match.matcher)
+            else:  # unmatched: odometry carries the chain, and says so
+                factor = RelativePoseFactor(anchor.key, kf.key, relative, cov, "odometry", source="odometry")
             return FrontendResult(stamp, kf.key, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]),
                                   local, match, kf, factor)
         return FrontendResult(stamp, anchor.key, relative, cov, local, match, None, None)

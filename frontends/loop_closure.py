@@ -27,6 +27,7 @@ class LoopConfig(BaseModel):
     min_inlier_ratio: float = Field(0.75, ge=0, le=1)
     max_rmse: float = Field(0.05, gt=0, description="point-to-line rmse of an accepted match (m)")
     min_score: float = Field(0.55, ge=0, le=1, description="correlative score needed")
+    max_sigma: float = Field(0.025, gt=0, description="largest position sigma of an accepted match (m)")
     correlative: CorrelativeConfig = CorrelativeConfig()
     icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.08)
 
@@ -47,23 +48,29 @@ class LoopVerifier:
         self.correlative = CorrelativeMatcher(self.config.correlative)
 
     def verify(self, key_j: int, submap: list[tuple[np.ndarray, ScanPoints]], key_k: int,
-               scan_k: ScanPoints, guess, search: bool = True) -> LoopVerdict:
-        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j."""
+               scan_k: ScanPoints, guess, search: bool = True, guess_covariance=None) -> LoopVerdict:
+        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j.
+
+        guess_covariance (world-additive, in j's frame): how far the graph may have
+        drifted. It is the matcher's prior, so that where the submap is degenerate
+        (a corridor's length) the match stays at the graph's guess instead of
+        sliding to an arbitrary local minimum a metre away.
+        """
         cfg = self.config
         reference = build_reference(submap)
         guess = np.asarray(guess, float)
         # ICP straight from the graph's guess is enough when drift is small; the
         # correlative search (100x the cost) runs only when that fails.
-        match = self.icp.match(reference, scan_k.points, guess)
+        match = self.icp.match(reference, scan_k.points, guess, prior_covariance=guess_covariance)
         problem = self._problem(match)
         score = float("nan")
         used_search = False
         if problem is not None and search:
-            found = self.correlative.match(self.correlative.grids(reference.points), scan_k.points, guess)
+            found = self.correlative.match(self.correlative.grid(reference.points), scan_k.points, guess)
             score = found.score
             if score < cfg.min_score:
                 return LoopVerdict(False, f"correlative score {score:.2f} < {cfg.min_score}", None, None, score)
-            match = self.icp.match(reference, scan_k.points, found.pose)
+            match = self.icp.match(reference, scan_k.points, found.pose, prior_covariance=guess_covariance)
             problem = self._problem(match)
             used_search = True
         if problem is not None:
@@ -77,6 +84,10 @@ class LoopVerifier:
         cfg = self.config
         if not match.converged:
             return "icp did not converge"
+        sigma = float(np.sqrt(np.linalg.eigvalsh(match.covariance[:2, :2])[-1]))
+        if sigma > cfg.max_sigma:
+            # A corridor: along it the match is any of many local minima.
+            return f"degenerate match (sigma {sigma:.3f} m > {cfg.max_sigma})"
         if match.inlier_ratio < cfg.min_inlier_ratio:
             return f"inlier ratio {match.inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
         if match.rmse > cfg.max_rmse:

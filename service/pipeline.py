@@ -39,6 +39,7 @@ class PipelineConfig(BaseModel):
     odometry_factors: bool = True
     loop_submap_half: int = Field(4, ge=0, description="keyframes each side of a loop candidate in its submap")
     loop_every: int = Field(1, ge=1, description="search loops at every n-th keyframe")
+    loop_prior: bool = Field(False, description="hold loop matches near the graph's guess (drift prior)")
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ class RobotPipeline:
         self._last_odom_stamp = -np.inf
         self.loops_accepted = 0
         self.loops_rejected = 0
+        self.loop_log: list | None = None  # set to a list to record every verification
         self.scans_processed = 0
         self.odom_processed = 0
 
@@ -172,16 +174,29 @@ class RobotPipeline:
             neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, max(hi, j + 1))]
             submap = relative_submap(poses[j], neighbours)
             guess = between(poses[j], poses[row])
-            verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess)
+            travelled = self._path_length[row] - self._path_length[j]
+            prior = self._drift_covariance(travelled) if self.config.loop_prior else None
+            verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess,
+                                           guess_covariance=prior)
             if verdict.accepted:
                 factors.append(verdict.factor)
             else:
                 rejected += 1
+            if self.loop_log is not None:
+                self.loop_log.append((self.graph.stamps[current.key], self.keyframes[j].key, current.key,
+                                      guess, verdict))
         if factors:
             self.graph.add_factors(factors)
         self.loops_accepted += len(factors)
         self.loops_rejected += rejected
         return len(factors), rejected
+
+    def _drift_covariance(self, travelled: float) -> np.ndarray:
+        """How far the graph may be off after travelling this far without a loop."""
+        c = self.config.loop_search
+        sxy = min(c.drift_sigma_base + c.drift_sigma_per_m * travelled, c.max_radius)
+        sth = min(c.drift_sigma_theta_base + c.drift_sigma_theta_per_m * travelled, np.pi / 4)
+        return np.diag([sxy * sxy, sxy * sxy, sth * sth])
 
     # -- queries ----------------------------------------------------------------------------
     def latest_pose(self) -> tuple[float, np.ndarray, np.ndarray]:

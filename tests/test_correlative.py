@@ -1,18 +1,29 @@
 import numpy as np
 
 from frontends.correlative import CorrelativeMatcher
-from frontends.scan2d import ranges_to_points
+from frontends.icp2d import PointToLineICP, Reference
+from frontends.scan2d import make_scan_points, ranges_to_points
 from tests.sim2d import box_room, cast
 
 ANGLES = np.radians(np.arange(-90, 90, 1.0))
 
 
-def test_finds_a_far_off_match():
+def _scan(walls, pose):
+    r = cast(walls, pose, ANGLES, 30, 0.01).astype(np.float32)
+    return ranges_to_points(r, ANGLES[0], np.radians(1.0), 0, 30)
+
+
+def test_finds_a_far_off_match_that_icp_then_refines():
     walls = np.vstack([box_room(12, 8), [[4, 0, 4, 3], [8, 8, 8, 5], [0, 4, 2, 4]]])
-    ref = ranges_to_points(cast(walls, (6, 4, 0.0), ANGLES, 30, 0.01).astype(np.float32), ANGLES[0], 1e-2 * 0 + np.radians(1), 0, 30)
-    cur = ranges_to_points(cast(walls, (6.6, 3.6, np.radians(12)), ANGLES, 30, 0.01).astype(np.float32), ANGLES[0], np.radians(1), 0, 30)
+    ref, cur = _scan(walls, (6, 4, 0.0)), _scan(walls, (6.6, 3.6, np.radians(12)))
+    truth = np.array([0.6, -0.4, np.radians(12)])
     m = CorrelativeMatcher()
-    res = m.match(m.grids(ref), cur, np.zeros(3))
-    assert np.hypot(res.pose[0] - 0.6, res.pose[1] + 0.4) < 0.08
-    assert abs(res.pose[2] - np.radians(12)) < np.radians(1.5)
-    assert res.score > 0.7
+    coarse = m.match(m.grid(ref), cur, np.zeros(3))
+    # Within one coarse cell and angle step of the truth...
+    assert np.hypot(*(coarse.pose[:2] - truth[:2])) < 0.15
+    assert abs(coarse.pose[2] - truth[2]) < np.radians(1.6)
+    assert coarse.score > 0.7
+    # ...where ICP alone from zero would not get, but from here it does.
+    s = make_scan_points(ref)
+    fine = PointToLineICP().match(Reference.build(s.points, s.normals, s.weights), cur, coarse.pose)
+    assert np.hypot(*(fine.pose[:2] - truth[:2])) < 0.01 and abs(fine.pose[2] - truth[2]) < np.radians(0.2)

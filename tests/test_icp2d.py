@@ -7,7 +7,7 @@ from frontends.se2 import between
 from tests.sim2d import box_room, cast, corridor
 
 ANGLES = np.radians(np.arange(-90, 90, 0.5))
-HONEST = ICPConfig(covariance_scale=1.0, covariance_floor=(0.0, 0.0, 0.0))
+HONEST = ICPConfig(effective_points=1e9, covariance_floor=(0.0, 0.0, 0.0))  # the bare Hessian
 
 
 def scan_at(walls, pose, sigma=0.01, seed=0):
@@ -41,23 +41,24 @@ def test_covariance_is_largest_along_a_corridor():
     assert evals[-1] > 50 * evals[0]       # sigma along >= 7x sigma across
 
 
-def test_covariance_matches_the_spread_of_errors():
-    """Over many noisy pairs the normalized squared error (NEES, ideal 3) of the default
-    covariance is neither overconfident (>> 3) nor uninformative (<< 1). The bare Hessian
-    is overconfident even here (the reference scan's noise is shared by all residuals)."""
+def test_hessian_covariance_tracks_the_spread_of_errors():
+    """With the simulator's independent range noise, the bare Hessian covariance is within a
+    small factor of the spread of errors (NEES ideal 3; a little above, since the reference
+    scan's own noise is shared by all residuals). Real scans need more; see
+    test_covariance_realdata.py for the default's calibration."""
     walls = box_room(8, 6)
     ref_pose, cur_pose = np.array([3.0, 2.0, 0.3]), np.array([3.3, 2.2, 0.35])
     truth = between(ref_pose, cur_pose)
     nees = []
     for k in range(60):
         ref = reference_of(scan_at(walls, ref_pose, 0.02, 100 + k))
-        res = PointToLineICP().match(ref, scan_at(walls, cur_pose, 0.02, 200 + k), np.zeros(3))
+        res = PointToLineICP(HONEST).match(ref, scan_at(walls, cur_pose, 0.02, 200 + k), np.zeros(3))
         c, s = np.cos(res.pose[2]), np.sin(res.pose[2])
         dw = res.pose - truth
         e = np.array([c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1], dw[2]])  # in the scan's tangent
         nees.append(e @ np.linalg.solve(res.covariance, e))
     mean = float(np.mean(nees))
-    assert 0.5 < mean < 6.0, mean
+    assert 1.5 < mean < 12.0, mean
 
 
 def test_too_few_points_is_not_converged():
