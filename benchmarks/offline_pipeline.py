@@ -22,10 +22,13 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 ap = argparse.ArgumentParser()
 ap.add_argument("log", default="intel", nargs="?")
 ap.add_argument("--seconds", type=float, default=None)
+ap.add_argument("--config", default="{}", help="PipelineConfig overrides as JSON")
 args = ap.parse_args()
 log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
 rel = load_relations(DATA / f"{args.log}.relations")
-pipe = RobotPipeline("bench")
+from service.pipeline import PipelineConfig  # noqa: E402
+import json as _json  # noqa: E402
+pipe = RobotPipeline("bench", PipelineConfig(**_json.loads(args.config)))
 written = []
 t = time.perf_counter()
 for r in log.records:

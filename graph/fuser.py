@@ -89,9 +89,8 @@ class PoseFuser:
             # The graph moved (a loop closed) or the filter is off: slide toward the
             # graph by a bounded step per correction instead of jumping, whatever P is.
             cfg = self.config
-            scale = min(1.0, max(np.sqrt(cfg.gate_chi2 / d2),
-                                 min(cfg.slide_xy / max(np.hypot(y[0], y[1]), 1e-9),
-                                     cfg.slide_theta / max(abs(y[2]), 1e-9))))
+            scale = min(1.0, cfg.slide_xy / max(np.hypot(y[0], y[1]), 1e-9),
+                        cfg.slide_theta / max(abs(y[2]), 1e-9))
             self.ekf.x = self.ekf.x + scale * y
             self.ekf.x[2] = wrap(self.ekf.x[2])
             self.softened += 1

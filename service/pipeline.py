@@ -36,9 +36,14 @@ class PipelineConfig(BaseModel):
     loop: LoopConfig = LoopConfig()
     fuser: FuserConfig = FuserConfig()
     odometry_sigma: tuple[float, float] = Field((0.1, 0.1), description="odometry factor noise per m / per rad")
-    odometry_factors: bool = True
+    # The local matcher already uses odometry as its prior, so a second odometry
+    # factor beside each scan factor counts it twice, and a biased odometry (Intel's
+    # rotation) then bends the graph: on Intel's first 400 s the relation error was
+    # 0.143 m with both, 0.014 m without. Unmatched scans still get odometry factors.
+    odometry_factors: bool = False
     loop_submap_half: int = Field(4, ge=0, description="keyframes each side of a loop candidate in its submap")
     loop_every: int = Field(1, ge=1, description="search loops at every n-th keyframe")
+    anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
     loop_prior: bool = Field(False, description="hold loop matches near the graph's guess (drift prior)")
 
 
@@ -119,15 +124,17 @@ class RobotPipeline:
         self.graph.add_scan(stamp, result.anchor, result.relative)
         anchor_pose = self.graph.pose(result.anchor)
         pose = compose(anchor_pose, result.relative)
-        # Anchor uncertainty carried to the scan, plus the scan's own match uncertainty.
-        Ad = adjoint(result.relative)
-        Ainv = np.linalg.inv(Ad)
-        cov = Ainv @ self._anchor_cov @ Ainv.T + result.covariance
-        # Fuser works in world-additive (x, y, theta): rotate the local tangent.
+        # The graph pose's uncertainty in the map frame: the anchor's marginal carried
+        # to the scan, plus the scan's own match uncertainty.
+        Ainv = np.linalg.inv(adjoint(result.relative))
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        world_cov = B @ cov @ B.T
-        self.fuser.correct(pose, world_cov, odom_pose)
+        B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])   # local tangent -> world-additive
+        world_cov = B @ (Ainv @ self._anchor_cov @ Ainv.T + result.covariance) @ B.T
+        # The fuser gets only the local part: successive graph poses share the anchor's
+        # (global) error, so feeding the marginal each scan would count it many times
+        # over; with the local part the published pose follows the graph closely.
+        local_cov = B @ (result.covariance + np.diag(np.square(self.config.anchor_sigma))) @ B.T
+        self.fuser.correct(pose, local_cov, odom_pose)
         if self.fuser.initialized and self.fuser.stamp is None:
             self.fuser.stamp = stamp
         self.scans_processed += 1

@@ -1,0 +1,81 @@
+"""End-to-end benchmark: the full Intel and FR079 logs through `zenloc run` (zenoh on loopback).
+
+    .venv/bin/python benchmarks/bench_carmen.py [intel fr079] [--markdown]
+
+Each log runs in its own `zenloc run` process (so peak RSS is that run's), with the
+pose-query prober on. Prints relation error, wall clock vs data duration, peak RSS
+and pose-query latency beside Cartographer's published figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "carmen"
+ZENLOC = ROOT / ".venv" / "bin" / "zenloc"
+
+# Hess et al., ICRA 2016, tables II and V (see ../shared/data/README.md).
+CARTOGRAPHER = {
+    "intel": ("0.0229 ± 0.0239", "0.453 ± 1.335", "179 s / 2,691 s"),
+    "fr079": ("0.0452 ± 0.0354", "0.538 ± 0.718", "62 s / 1,061 s"),
+}
+TARGETS = {"intel": (0.030, 0.8), "fr079": (0.050, 0.7)}
+
+
+def run(log: str) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "result.json"
+        cmd = [str(ZENLOC), "run", str(DATA / f"{log}.clf.bz2"), "--relations", str(DATA / f"{log}.relations"),
+               "--probe-latency", "--json", str(out), "--no-progress"]
+        print("$", " ".join(cmd), file=sys.stderr, flush=True)
+        subprocess.run(cmd, check=True)
+        return json.loads(out.read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("logs", nargs="*", default=["intel", "fr079"])
+    ap.add_argument("--markdown", action="store_true", help="print the README table")
+    args = ap.parse_args()
+    rows = []
+    for log in args.logs:
+        r = run(log)
+        z = r["zenloc"]
+        ok_t, ok_r = TARGETS[log]
+        met = z["trans_mean"] <= ok_t and z["rot_mean_deg"] <= ok_r
+        rows.append((
+            log,
+            f"{z['trans_mean']:.4f} ± {z['trans_std']:.4f}",
+            f"{z['rot_mean_deg']:.3f} ± {z['rot_std_deg']:.3f}",
+            f"{r['wall_s']:.0f} s / {r['duration_s']:,.0f} s ({r['duration_s'] / r['wall_s']:.1f}x)",
+            f"{r['peak_rss_mb']:.0f} MB",
+            (f"{r['pose_latency_ms']['p50']:.2f} / {r['pose_latency_ms']['p99']:.2f} ms"
+             if r.get("pose_latency_ms") else "n/a"),
+            f"{r['scans_acked']}/{r['scans_total']}",
+            *CARTOGRAPHER[log],
+            f"{r['odometry']['trans_mean']:.2f} m, {r['odometry']['rot_mean_deg']:.1f} deg",
+            "yes" if met else "NO",
+        ))
+    head = ("log", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS", "pose query p50/p99",
+            "scans acked", "Cartographer trans (m)", "Cartographer rot (deg)", "Cartographer wall / data",
+            "odometry alone", "accuracy target met")
+    if args.markdown:
+        print("| " + " | ".join(head) + " |")
+        print("|" + "---|" * len(head))
+        for row in rows:
+            print("| " + " | ".join(row) + " |")
+    else:
+        for row in rows:
+            print()
+            for h, v in zip(head, row):
+                print(f"  {h:26s} {v}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""The transport-free pipeline on the first minutes of the real Intel log."""
+
+import numpy as np
+import pytest
+
+from frontends.scan2d import ranges_to_points
+from service.carmen import OdomRecord
+from service.errors import NotReady, TimeBackwards
+from service.metrics import load_relations, relation_error
+from service.pipeline import RobotPipeline
+
+pytestmark = pytest.mark.realdata
+
+
+def _points(r, pipe):
+    return ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
+                            pipe.config.laser.max_range)
+
+
+@pytest.fixture(scope="module")
+def run_head(intel_head):
+    pipe = RobotPipeline("intel")
+    outcomes = []
+    for r in intel_head.records:
+        if isinstance(r, OdomRecord):
+            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+        else:
+            outcomes.append(pipe.add_scan(r.stamp, _points(r, pipe), r.odom))
+    return pipe, outcomes
+
+
+def test_every_scan_gets_a_pose_and_beats_odometry(run_head, intel_head, data_dir):
+    pipe, outcomes = run_head
+    scans = intel_head.scans
+    stamps, poses = pipe.trajectory()
+    assert len(stamps) == len(scans) == len(outcomes)
+    written = np.array([s.stamp_written for s in scans])
+    rel = load_relations(data_dir / "carmen" / "intel.relations")
+    inside = np.isin(np.round(rel[:, 0], 6), np.round(written, 6)) & np.isin(np.round(rel[:, 1], 6), np.round(written, 6))
+    rel = rel[inside]
+    assert len(rel) > 50
+    ours = relation_error(written, poses, rel)
+    odom = relation_error(written, np.array([s.odom for s in scans]), rel)
+    assert ours.trans_mean < 0.03 and ours.rot_mean_deg < 0.6
+    assert ours.trans_mean < 0.25 * odom.trans_mean and ours.rot_mean_deg < 0.25 * odom.rot_mean_deg
+    assert pipe.loops_accepted > 0
+    assert all(np.all(np.isfinite(o.covariance)) for o in outcomes)
+
+
+def test_published_pose_stays_close_to_the_graph_and_never_jumps(run_head):
+    pipe, _ = run_head
+    fused = np.array(pipe.fused.poses)
+    steps = np.hypot(*np.diff(fused[:, :2], axis=0).T)
+    assert steps.max() < 0.3     # odometry at ~10 Hz moves < 0.1 m; corrections slide
+    _, pose, cov = pipe.latest_pose()
+    _, traj = pipe.trajectory()
+    assert np.hypot(*(pose[:2] - traj[-1, :2])) < 0.2
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_time_going_backwards_is_refused_and_changes_nothing(run_head):
+    pipe, _ = run_head
+    n = len(pipe.graph.scans)
+    stamp, *_ = pipe.latest_pose()
+    with pytest.raises(TimeBackwards):
+        pipe.add_scan(stamp - 100.0, np.zeros((50, 2)), (0, 0, 0))
+    with pytest.raises(TimeBackwards):
+        pipe.add_odometry(stamp - 100.0, (0, 0, 0))
+    assert len(pipe.graph.scans) == n
+
+
+def test_a_scan_before_any_odometry_is_not_ready():
+    pipe = RobotPipeline("fresh")
+    with pytest.raises(NotReady):
+        pipe.add_scan(1.0, np.zeros((50, 2)))
+    with pytest.raises(NotReady):
+        pipe.latest_pose()
