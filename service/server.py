@@ -1,0 +1,1005 @@
+"""The zenloc service: zenoh in, RobotPipeline per robot, zenoh out.
+
+    robots ── zenloc/<robot>/odom, zenloc/<robot>/scan/<sensor> ──► one callback subscriber:
+                                              decode, validate, enqueue (never heavy work)
+    per-robot worker thread ◄── bounded queue (odometry + scans, in arrival order)
+        │   └─ its RobotPipeline, in a child process of its own (or a thread: workers="thread")
+        ├─► zenloc/<robot>/pose    PoseEstimate2D per odometry message
+        ├─► zenloc/<robot>/ack     ScanAck per scan (accepted or not: replay flow control)
+        └─► zenloc/<robot>/errors  ErrorReply per refused input
+    queryables: zenloc/*/pose (snapshot, never waits on the worker), zenloc/*/trajectory
+    (computed by the worker between two messages), zenloc/*/status, zenloc/status
+
+Bad input never reaches a pipeline: it is counted, logged (rate-limited) and
+answered with an ErrorReply on the robot's errors key (or only logged and
+counted when the key does not even name a valid robot).
+
+Embedding::
+
+    with ZenlocService(ZenohSettings(listen=["tcp/127.0.0.1:7447"])) as service:
+        service.run_forever()
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import sys
+import threading
+import time
+from collections import Counter, deque
+from typing import Callable, Optional
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ConfigDict, Field
+
+from frontends.scan2d import ranges_to_points
+from proto import keys, wire
+from proto.errors import InvalidKey, MessageTooLarge, ProtoError, ValidationFailed
+from proto.models import (
+    ErrorReply,
+    LaserScan2D,
+    Odometry2D,
+    PoseEstimate2D,
+    RobotStatus,
+    ScanAck,
+    ServiceStatus,
+    Trajectory2D,
+    parse_pose_query,
+)
+from proto.names import is_valid_name
+
+from .errors import Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
+from .odom_buffer import PoseHistory
+from .pipeline import PipelineConfig, RobotPipeline
+from .session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
+
+__all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
+
+log = logging.getLogger("zenloc.service")
+
+try:
+    from importlib.metadata import version as _version
+
+    VERSION = _version("zenloc")
+except Exception:  # not installed (running from a checkout)
+    VERSION = "0.1.0"
+
+DEFAULT_MAX_QUEUE = 256
+DEFAULT_MAX_ROBOTS = 64
+DEFAULT_MAX_INPUT_BYTES = 1 << 20  # a MAX_BEAMS scan is ~33 KiB; nothing legitimate comes close
+
+
+class ServiceConfig(BaseModel):
+    """Everything ``zenloc serve --config FILE.json`` can set (flags override it)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    zenoh: ZenohSettings = ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
+    pipeline: PipelineConfig = PipelineConfig()
+    max_queue: int = Field(DEFAULT_MAX_QUEUE, ge=1, description="messages queued per robot before backpressure")
+    max_robots: int = Field(DEFAULT_MAX_ROBOTS, ge=1)
+    max_input_bytes: int = Field(DEFAULT_MAX_INPUT_BYTES, ge=1024)
+    status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class _LogLimiter:
+    """At most one log line per (robot, code) every ``interval`` seconds, with a suppressed count."""
+
+    def __init__(self, logger: logging.Logger, interval: float = 5.0, max_keys: int = 4096):
+        self.logger = logger
+        self.interval = interval
+        self.max_keys = max_keys
+        self._lock = threading.Lock()
+        self._state: dict[tuple, list] = {}
+
+    def warning(self, key: tuple, message: str, level: int = logging.WARNING) -> None:
+        now = time.monotonic()
+        with self._lock:
+            state = self._state.get(key)
+            if state is not None and now - state[0] < self.interval:
+                state[1] += 1
+                return
+            suppressed = state[1] if state is not None else 0
+            if len(self._state) >= self.max_keys:  # keys come from peers: bound them
+                self._state.clear()
+            self._state[key] = [now, 0]
+        if suppressed:
+            message += f" (+{suppressed} similar in the last {self.interval:.0f} s)"
+        self.logger.log(level, "%s", message)
+
+
+def _covariance(c) -> np.ndarray:
+    """Exactly symmetric, PSD 3x3 (filters drift by round-off; the wire model is strict)."""
+    c = np.asarray(c, dtype=np.float64).reshape(3, 3)
+    c = 0.5 * (c + c.T)
+    w, v = np.linalg.eigh(c)
+    if w.min() < 0.0:
+        c = (v * np.maximum(w, 0.0)) @ v.T
+        c = 0.5 * (c + c.T)
+    return c
+
+
+def _estimate(stamp: float, pose, cov, source: str, frame_id: str = "map") -> PoseEstimate2D:
+    return PoseEstimate2D(stamp=stamp, x=float(pose[0]), y=float(pose[1]), theta=float(pose[2]),
+                          covariance=_covariance(cov), source=source, frame_id=frame_id)
+
+
+def _check_no_parameters(query: zenoh.Query) -> None:
+    text = str(query.parameters)
+    for item in text.replace("&", ";").split(";"):
+        name = item.partition("=")[0]
+        if name and not name.startswith("_"):  # "_..." is zenoh-reserved
+            raise ValidationFailed(f"unknown selector parameter {name[:64]!r} (this query takes none)",
+                                   [(name[:64], "unknown parameter")])
+
+
+def _robot_chunk(key: str) -> Optional[str]:
+    """The robot name of a (possibly invalid) zenloc key, if that chunk is a valid name."""
+    parts = key.split("/")
+    if len(parts) >= 3 and parts[0] == keys.PREFIX and is_valid_name(parts[1]):
+        return parts[1]
+    return None
+
+
+#: what the input subscriber listens to; _input_kind sorts it out
+INPUT_ALL = f"{keys.PREFIX}/*/**"
+_OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory"))
+
+
+def _input_kind(key: str) -> Optional[str]:
+    """ "odom", "scan", "output" (a zenloc output key: not for us) or None (not a zenloc key)."""
+    parts = key.split("/", 3)
+    if len(parts) >= 3 and parts[2] in ("odom", "scan"):
+        return parts[2]
+    if (len(parts) == 3 and parts[2] in _OUTPUT_KINDS) or (len(parts) == 2 and parts[1] == "status"):
+        return "output"
+    return None
+
+
+def _has_wildcard(key: str) -> bool:
+    return "*" in key
+
+
+_KIND_FIELD = {"odom": "odom", "scan": "scans"}
+
+
+# --------------------------------------------------------------------------- pipeline backends
+#
+# A robot's pipeline runs either in a thread of this process ("thread") or in a
+# child process of its own ("process", the default). Python's GIL makes the
+# choice matter: the matcher releases and re-takes the GIL many times per scan,
+# and a zenoh callback waiting for it can be starved for the whole scan (~5 ms),
+# so the pose queryable only keeps a ~1 ms p99 when the heavy work runs in
+# another process. It also lets robots use separate cores. The robot's queue,
+# counters, snapshot and publishing stay in this process either way.
+
+
+def _default_pipeline(config: PipelineConfig, name: str) -> RobotPipeline:
+    return RobotPipeline(name, config)
+
+
+class _LocalBackend:
+    """The pipeline operations a robot's worker needs, with plain-data results."""
+
+    def __init__(self, pipeline: RobotPipeline):
+        self.pipeline = pipeline
+
+    def odometry(self, stamp: float, x: float, y: float, theta: float):
+        pipe = self.pipeline
+        pose, cov = pipe.add_odometry(stamp, (x, y, theta))
+        return np.asarray(pose, float), np.asarray(cov, float), bool(pipe.fuser.initialized)
+
+    def scan(self, stamp: float, ranges: np.ndarray, angle_min: float, angle_increment: float,
+             range_min: float, range_max: float, mount, odom):
+        pipe = self.pipeline
+        points = ranges_to_points(ranges, angle_min, angle_increment, range_min, range_max, mount=mount,
+                                  max_usable_range=pipe.config.laser.max_range)
+        out = pipe.add_scan(stamp, points, None if odom is None else np.asarray(odom, float))
+        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
+                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
+                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected}
+
+    def trajectory(self):
+        stamps, poses = self.pipeline.trajectory()
+        return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
+
+    def close(self, timeout: float = 0.0) -> None:
+        pass
+
+
+class WorkerFailed(ZenlocError):
+    """The pipeline raised something that is not a ZenlocError (a bug), or its process died."""
+
+    code = "internal"
+
+
+_ERROR_TYPES = {cls.__name__: cls for cls in (BadInput, TimeBackwards, UnknownRobot, Backpressure, NotReady,
+                                              ServiceUnavailable, ZenlocError)}
+
+
+def _worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> None:
+    """Serve (op, args) requests on ``conn`` with a _LocalBackend until "close" or EOF."""
+    try:
+        backend = _LocalBackend(factory(name))
+    except Exception as exc:
+        logging.getLogger("zenloc.worker").exception("robot %s: cannot create its pipeline", name)
+        conn.send(("err", ("WorkerFailed", "internal", f"cannot create pipeline: {type(exc).__name__}: {exc}")))
+        return
+    conn.send(("ok", None))
+    while True:
+        try:
+            op, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        if op == "close":
+            return
+        try:
+            reply = ("ok", getattr(backend, op)(*args))
+        except ZenlocError as exc:
+            reply = ("err", (type(exc).__name__, exc.code, str(exc)))
+        except Exception as exc:
+            logging.getLogger("zenloc.worker").exception("robot %s: %s failed", name, op)
+            reply = ("err", ("WorkerFailed", "internal", f"{type(exc).__name__}: {exc}"))
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+
+
+def _worker_entry() -> None:
+    """Child process entry: ``python -c "import service.server as s; s._worker_entry()" FD``."""
+    import signal
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops us
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s zenloc worker: %(message)s")
+    conn = Connection(int(sys.argv[1]))
+    try:
+        name, factory = conn.recv()
+    except (EOFError, OSError):
+        return
+    _worker_main(conn, name, factory)
+
+
+class _ProcessBackend:
+    """_LocalBackend's operations, run by a child Python process over a socket pair.
+
+    A plain subprocess (not multiprocessing's spawn/forkserver): nothing of the
+    parent's __main__ is re-run, and nothing is forked from a process that runs
+    zenoh's threads. The child needs ~1.5 s to import the pipeline; messages
+    queue meanwhile.
+    """
+
+    def __init__(self):
+        """Start the interpreter now (it imports the pipeline meanwhile); assign() gives it a robot."""
+        import os
+        import socket
+        import subprocess
+        from multiprocessing.connection import Connection
+
+        self.name = "(spare)"
+        parent_sock, child_sock = socket.socketpair()
+        fd = child_sock.fileno()
+        paths = [os.getcwd() if p == "" else p for p in sys.path]
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in paths if os.path.isdir(p)))
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", "import service.server as s; s._worker_entry()", str(fd)],
+                pass_fds=(fd,), env=env, stdin=subprocess.DEVNULL)
+        finally:
+            child_sock.close()
+        self.conn = Connection(parent_sock.detach())
+        self.assigned = False
+        self.ready = False
+        self.dead = False
+
+    def assign(self, name: str, factory: Callable[[str], RobotPipeline]) -> "_ProcessBackend":
+        self.name = name
+        self.assigned = True
+        try:
+            self.conn.send((name, factory))
+        except OSError:
+            self.dead = True
+        return self
+
+    def alive(self) -> bool:
+        return not self.dead and self.proc.poll() is None
+
+    def _recv(self):
+        try:
+            return self.conn.recv()
+        except (EOFError, OSError):
+            self.dead = True
+            try:
+                self.proc.wait(1.0)
+            except Exception:
+                pass
+            raise WorkerFailed(f"robot {self.name!r}: its pipeline process died "
+                               f"(exit code {self.proc.returncode})") from None
+
+    @staticmethod
+    def _result(status: str, value):
+        if status == "ok":
+            return value
+        cls_name, code, message = value
+        exc = _ERROR_TYPES.get(cls_name, WorkerFailed)(message)
+        exc.code = code
+        raise exc
+
+    def _call(self, op: str, *args):
+        if self.dead:
+            raise WorkerFailed(f"robot {self.name!r}: its pipeline process is gone "
+                               f"(exit code {self.proc.returncode})")
+        if not self.ready:
+            status, value = self._recv()
+            if status != "ok":
+                self.dead = True
+            self._result(status, value)
+            self.ready = True
+        try:
+            self.conn.send((op, args))
+        except OSError:
+            self.dead = True
+            raise WorkerFailed(f"robot {self.name!r}: its pipeline process is gone") from None
+        return self._result(*self._recv())
+
+    def odometry(self, *args):
+        return self._call("odometry", *args)
+
+    def scan(self, *args):
+        return self._call("scan", *args)
+
+    def trajectory(self):
+        return self._call("trajectory")
+
+    def close(self, timeout: float = 5.0) -> None:
+        import subprocess
+
+        try:
+            if self.assigned:
+                self.conn.send(("close", ()))
+            else:
+                self.conn.close()  # a spare waits for its robot: EOF ends it
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("robot %s: pipeline process did not exit; killing it", self.name)
+            self.proc.kill()
+            self.proc.wait(2.0)
+        if not self.conn.closed:
+            self.conn.close()
+
+
+# --------------------------------------------------------------------------- one robot
+
+
+class _Robot:
+    """A robot's queue, worker thread, pipeline backend, counters and query snapshot."""
+
+    def __init__(self, service: "ZenlocService", name: str, backend):
+        self.service = service
+        self.name = name
+        self.backend = backend
+        self.max_queue = service.max_queue
+        session = service.session
+        self.pose_pub = session.declare_publisher(keys.pose(name))
+        # Acks drive the replay's flow control: block rather than drop under congestion.
+        self.ack_pub = session.declare_publisher(keys.ack(name), congestion_control=zenoh.CongestionControl.BLOCK)
+        self.err_pub = session.declare_publisher(keys.errors(name))
+
+        self.cond = threading.Condition()  # guards everything below up to the snapshot
+        self.queue: deque = deque()
+        self.requests: deque[Callable[[], None]] = deque()
+        self.busy = False
+        self.exited = False
+        self.stopping = False
+        self.discard = True
+        self.sensor: Optional[str] = None
+        self.last_in = {"odom": -math.inf, "scan": -math.inf}
+        self.counts: Counter = Counter()
+        self.errors_by_code: Counter = Counter()
+        self.last_stamp: Optional[float] = None
+
+        self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
+        self.latest: Optional[bytes] = None  # encoded PoseEstimate2D, ready to reply
+        self.history = PoseHistory()
+
+        self.thread = threading.Thread(target=self._run, name=f"zenloc-{name}", daemon=True)
+
+    # -- called from zenoh callback threads ----------------------------------------------------
+    def note_received(self, kind: Optional[str]) -> None:
+        if kind is None:
+            return
+        with self.cond:
+            self.counts[f"{_KIND_FIELD[kind]}_received"] += 1
+
+    def note_rejected(self, kind: Optional[str], code: str) -> None:
+        with self.cond:
+            if kind is not None:
+                self.counts[f"{_KIND_FIELD[kind]}_rejected"] += 1
+            self.errors_by_code[code] += 1
+
+    def submit(self, kind: str, msg, key: str, sensor: Optional[str]) -> None:
+        """Enqueue a validated message or raise the reason it is refused."""
+        with self.cond:
+            if self.stopping:
+                raise ServiceUnavailable("the service is shutting down")
+            if kind == "scan" and self.sensor is not None and sensor != self.sensor:
+                raise BadInput(
+                    f"only one 2D laser per robot is supported for now: robot {self.name!r} already "
+                    f"uses sensor {self.sensor!r}, so scans from sensor {sensor!r} are refused")
+            last = self.last_in[kind]
+            if msg.stamp < last:
+                raise TimeBackwards(f"{kind} stamp {msg.stamp:.6f} is before the previous {last:.6f}")
+            if len(self.queue) >= self.max_queue:
+                raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
+                                   f"{self.max_queue}); {kind} refused, slow down or wait for acks")
+            if kind == "scan":
+                self.sensor = sensor
+            self.last_in[kind] = msg.stamp
+            self.last_stamp = msg.stamp if self.last_stamp is None else max(self.last_stamp, msg.stamp)
+            self.queue.append((kind, msg, key))
+            self.cond.notify_all()
+
+    def request(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the worker before its next message (it owns the pipeline)."""
+        with self.cond:
+            if self.exited or not self.thread.is_alive():
+                raise ServiceUnavailable(f"robot {self.name!r} worker is not running")
+            self.requests.append(fn)
+            self.cond.notify_all()
+
+    def pose_reply(self, stamp: Optional[float]) -> bytes:
+        if stamp is None:
+            data = self.latest
+            if data is None:
+                raise NotReady(f"robot {self.name!r} has no pose yet (needs odometry)")
+            return data
+        with self.snap_lock:
+            found = self.history.at(stamp)
+            span = (self.history.stamps[0], self.history.stamps[-1]) if len(self.history) else None
+        if found is None:
+            where = f"[{span[0]:.6f}, {span[1]:.6f}]" if span else "empty (no fused pose yet)"
+            raise NotReady(f"no pose for robot {self.name!r} at {stamp:.6f}: the buffered span is {where}")
+        pose, cov = found
+        return wire.encode(_estimate(stamp, pose, cov, "fused"))
+
+    def status(self) -> RobotStatus:
+        with self.cond:
+            c = self.counts
+            return RobotStatus(
+                name=self.name,
+                odom_received=c["odom_received"], odom_rejected=c["odom_rejected"],
+                scans_received=c["scans_received"], scans_processed=c["scans_processed"],
+                scans_rejected=c["scans_rejected"], keyframes=c["keyframes"],
+                loop_closures_accepted=c["loops_accepted"], loop_closures_rejected=c["loops_rejected"],
+                queue_depth=len(self.queue), last_stamp=self.last_stamp,
+                errors_by_code=dict(self.errors_by_code),
+            )
+
+    # -- the worker ----------------------------------------------------------------------------
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self, discard: bool) -> None:
+        with self.cond:
+            self.stopping = True
+            self.discard = discard
+            self.cond.notify_all()
+
+    def wait_idle(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while self.queue or self.requests or self.busy:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.cond.wait(remaining)
+        return True
+
+    def _run(self) -> None:
+        while True:
+            with self.cond:
+                while not (self.queue or self.requests or self.stopping):
+                    self.cond.wait()
+                if self.requests:
+                    item = self.requests.popleft()
+                elif self.queue and not (self.stopping and self.discard):
+                    item = self.queue.popleft()
+                else:
+                    if self.queue:
+                        log.info("robot %s: discarding %d queued messages at shutdown", self.name, len(self.queue))
+                        self.queue.clear()
+                    self.exited = True
+                    self.cond.notify_all()
+                    return
+                self.busy = True
+            try:
+                if callable(item):
+                    item()
+                else:
+                    kind, msg, key = item
+                    (self._odometry if kind == "odom" else self._scan)(msg, key)
+            except Exception:  # a bug, not bad input: keep the robot alive
+                log.exception("robot %s: unexpected error in worker", self.name)
+            finally:
+                with self.cond:
+                    self.busy = False
+                    self.cond.notify_all()
+
+    def _failed(self, kind: str, key: str, exc: BaseException, seq: Optional[int] = None) -> None:
+        if isinstance(exc, WorkerFailed) or not isinstance(exc, (ZenlocError, ProtoError)):
+            log.error("robot %s: %s on %s failed in the pipeline: %s", self.name, kind, key, exc,
+                      exc_info=None if isinstance(exc, WorkerFailed) else exc)
+        self.service._refuse(self, self.name, kind, key, exc, seq=seq)
+
+    def _odometry(self, msg: Odometry2D, key: str) -> None:
+        try:
+            pose, cov, initialized = self.backend.odometry(msg.stamp, msg.x, msg.y, msg.theta)
+            if initialized:
+                est = _estimate(msg.stamp, pose, cov, "fused")
+            else:  # no scan yet: no map frame, report odometry as it is
+                est = _estimate(msg.stamp, (msg.x, msg.y, msg.theta), cov, "odometry", frame_id="odom")
+            data = wire.encode(est)
+        except Exception as exc:
+            self._failed("odom", key, exc)
+            return
+        with self.snap_lock:
+            if est.source == "fused":
+                self.history.append(msg.stamp, est.as_array(), est.covariance)
+            self.latest = data
+        self.pose_pub.put(data)
+
+    def _scan(self, msg: LaserScan2D, key: str) -> None:
+        t0 = time.perf_counter()
+        try:
+            m = msg.mount
+            odom = getattr(msg, "odom", None)
+            out = self.backend.scan(msg.stamp, msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min,
+                                    msg.range_max, (m.x, m.y, m.theta),
+                                    None if odom is None else (odom.x, odom.y, odom.theta))
+            pose = _estimate(msg.stamp, out["pose"], out["covariance"], "graph")
+        except Exception as exc:
+            self._failed("scan", key, exc, seq=msg.seq)
+            self.service._ack(self.name, msg, accepted=False, processing_ms=(time.perf_counter() - t0) * 1e3)
+            return
+        with self.cond:
+            self.counts["scans_processed"] += 1
+            self.counts["keyframes"] = out["keyframes"]
+            self.counts["loops_accepted"] = out["loops_accepted"]
+            self.counts["loops_rejected"] = out["loops_rejected"]
+        self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out["processing_ms"])
+
+    def trajectory(self) -> Trajectory2D:
+        stamps, poses = self.backend.trajectory()
+        return Trajectory2D(robot=self.name, stamps=stamps, poses=poses)
+
+    def close(self, timeout: float) -> None:
+        self.backend.close(timeout)
+
+    def undeclare(self) -> None:
+        for pub in (self.pose_pub, self.ack_pub, self.err_pub):
+            try:
+                pub.undeclare()
+            except Exception:  # session already closed
+                pass
+
+
+# --------------------------------------------------------------------------- the service
+
+
+class ZenlocService:
+    """The localization service on one zenoh session; a context manager.
+
+    ``session``: use an already open session (not closed here); otherwise one is
+    opened from ``settings`` on start() and closed on stop().
+    ``workers``: "process" (default) runs each robot's pipeline in a child process, so the
+    GIL-bound matcher never delays queries or other robots; "thread" keeps it in this process.
+    ``pipeline_factory(name)``: how robots get their pipeline (tests inject slow ones); with
+    process workers it must be picklable (a module-level function or class).
+    ``prewarm``: with process workers, keep one idle worker process ready (it needs ~1.5 s
+    of imports), so a new robot starts at once.
+    ``drain_on_stop``: process what is queued before stopping instead of discarding it.
+    """
+
+    def __init__(self, settings: ZenohSettings | None = None, pipeline_config: PipelineConfig | None = None, *,
+                 max_queue: int = DEFAULT_MAX_QUEUE, max_robots: int = DEFAULT_MAX_ROBOTS,
+                 max_input_bytes: int = DEFAULT_MAX_INPUT_BYTES, session: zenoh.Session | None = None,
+                 pipeline_factory: Callable[[str], RobotPipeline] | None = None,
+                 workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
+                 stop_timeout: float = 10.0):
+        if max_queue < 1 or max_robots < 1:
+            raise ValueError("max_queue and max_robots must be >= 1")
+        if workers not in ("process", "thread"):
+            raise ValueError(f"workers must be 'process' or 'thread', not {workers!r}")
+        self.workers = workers
+        self.prewarm = prewarm
+        self._spare: Optional[_ProcessBackend] = None
+        self.settings = settings if settings is not None else ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
+        self.pipeline_config = pipeline_config or PipelineConfig()
+        self.max_queue = max_queue
+        self.max_robots = max_robots
+        self.max_input_bytes = max_input_bytes
+        self.drain_on_stop = drain_on_stop
+        self.stop_timeout = stop_timeout
+        self._pipeline_factory = pipeline_factory or functools.partial(_default_pipeline, self.pipeline_config)
+        self._session = session
+        self._owns_session = session is None
+        self._lock = threading.Lock()
+        self._robots: dict[str, _Robot] = {}
+        self._subscribers: list = []
+        self._queryables: list = []
+        self._limiter = _LogLimiter(log)
+        #: refusals that could not be attributed to a robot (bad key, or before its first valid message)
+        self.unattributed: Counter = Counter()
+        self._started_at: Optional[float] = None
+        self._running = False
+        self._stopped = False
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise ServiceUnavailable("the service is not started")
+        return self._session
+
+    def __enter__(self) -> "ZenlocService":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self) -> "ZenlocService":
+        if self._running or self._stopped:
+            raise RuntimeError("a ZenlocService can be started once")
+        if self._session is None:
+            try:
+                self._session = zenoh.open(make_config(self.settings))
+            except zenoh.ZError as exc:
+                where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
+                raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
+        if self.workers == "process" and self.prewarm:
+            self._spare = _ProcessBackend()
+        self._started_at = time.monotonic()
+        self._running = True
+        s = self._session
+        try:
+            # Input first, zenloc/status last: a robot that sees zenloc/status answer
+            # knows everything else is declared (declarations travel in order).
+            # One subscriber for odometry and scans: zenoh-python runs each callback subscriber
+            # on its own thread, so two subscribers (ODOM_ALL, SCAN_ALL) would interleave a
+            # robot's odometry and scans differently from how they were sent.
+            origin = zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY
+            self._subscribers.append(s.declare_subscriber(INPUT_ALL, self._on_input, allowed_origin=origin))
+            self._queryables.append(s.declare_queryable(keys.POSE_QUERY_ALL, self._on_pose_query))
+            self._queryables.append(s.declare_queryable(keys.TRAJECTORY_QUERY_ALL, self._on_trajectory_query))
+            self._queryables.append(s.declare_queryable(keys.ROBOT_STATUS_ALL, self._on_robot_status_query))
+            self._queryables.append(s.declare_queryable(keys.status(), self._on_status_query))
+        except BaseException:
+            self.stop()
+            raise
+        log.info("zenloc %s serving (%s; listen %s; connect %s)", VERSION, self.settings.mode,
+                 ", ".join(self.settings.listen) or "-", ", ".join(self.settings.connect) or "-")
+        return self
+
+    def stop(self, drain: Optional[bool] = None) -> None:
+        """Stop input, stop workers (drain or discard), undeclare everything, close the session."""
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            self._running = False
+            robots = list(self._robots.values())
+            spare, self._spare = self._spare, None
+        drain = self.drain_on_stop if drain is None else drain
+        try:
+            for ent in self._subscribers:  # no new input
+                self._undeclare(ent)
+            for robot in robots:
+                robot.stop(discard=not drain)
+            deadline = time.monotonic() + self.stop_timeout
+            for robot in robots:
+                robot.thread.join(max(0.0, deadline - time.monotonic()))
+                if robot.thread.is_alive():
+                    log.warning("robot %s: worker still busy after %.0f s; leaving it (daemon thread)",
+                                robot.name, self.stop_timeout)
+            for robot in robots:
+                robot.close(max(1.0, deadline - time.monotonic()))
+                robot.undeclare()
+            if spare is not None:
+                spare.close(2.0)
+            for ent in self._queryables:  # after the workers: pending trajectory queries got answered
+                self._undeclare(ent)
+            self._subscribers.clear()
+            self._queryables.clear()
+        finally:
+            if self._owns_session and self._session is not None:
+                try:
+                    self._session.close()
+                except Exception:
+                    log.debug("session close failed", exc_info=True)
+            log.info("zenloc service stopped")
+
+    @staticmethod
+    def _undeclare(ent) -> None:
+        try:
+            ent.undeclare()
+        except Exception:
+            log.debug("undeclare failed", exc_info=True)
+
+    def run_forever(self, stop_event: Optional[threading.Event] = None, status_every: float = 30.0) -> None:
+        """Block until ``stop_event`` is set or Ctrl-C, logging a status line every ``status_every`` s."""
+        stop_event = stop_event or threading.Event()
+        try:
+            while not stop_event.wait(status_every):
+                self.log_status()
+        except KeyboardInterrupt:
+            log.info("interrupted")
+
+    def log_status(self) -> None:
+        status = self.status()
+        if not status.robots:
+            log.info("up %.0f s, no robots yet%s", status.uptime_s, self._unattributed_text())
+        for r in status.robots:
+            log.info("robot %s: odom %d (%d rejected), scans %d processed / %d received (%d rejected), "
+                     "%d keyframes, loops %d/%d, queue %d%s", r.name, r.odom_received, r.odom_rejected,
+                     r.scans_processed, r.scans_received, r.scans_rejected, r.keyframes,
+                     r.loop_closures_accepted, r.loop_closures_rejected, r.queue_depth,
+                     f", errors {r.errors_by_code}" if r.errors_by_code else "")
+        if status.robots and self.unattributed:
+            log.info("%s", self._unattributed_text().strip(", "))
+
+    def _unattributed_text(self) -> str:
+        return f", unattributed refusals {dict(self.unattributed)}" if self.unattributed else ""
+
+    # -- introspection -------------------------------------------------------------------------
+    @property
+    def robots(self) -> list[str]:
+        with self._lock:
+            return list(self._robots)
+
+    def robot_status(self, robot: str) -> RobotStatus:
+        return self._robot(robot).status()
+
+    def status(self) -> ServiceStatus:
+        with self._lock:
+            robots = list(self._robots.values())
+        uptime = 0.0 if self._started_at is None else time.monotonic() - self._started_at
+        return ServiceStatus(version=VERSION, uptime_s=uptime, robots=[r.status() for r in robots])
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """True once every robot's queue is empty and its worker idle (for tests and tools)."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            robots = list(self._robots.values())
+        return all(r.wait_idle(max(0.0, deadline - time.monotonic())) for r in robots)
+
+    def _robot(self, name: str) -> _Robot:
+        with self._lock:
+            robot = self._robots.get(name)
+            known = list(self._robots)
+        if robot is None:
+            shown = ", ".join(known[:10]) + (" ..." if len(known) > 10 else "")
+            raise UnknownRobot(f"unknown robot {name!r} (known: {shown or 'none'})")
+        return robot
+
+    def _get_or_create(self, name: str) -> _Robot:
+        with self._lock:
+            robot = self._robots.get(name)
+            if robot is not None:
+                return robot
+            if not self._running:
+                raise ServiceUnavailable("the service is shutting down")
+            if len(self._robots) >= self.max_robots:
+                raise Backpressure(f"the service is at its limit of {self.max_robots} robots; "
+                                   f"robot {name!r} refused")
+            robot = _Robot(self, name, self._backend(name))
+            self._robots[name] = robot
+            robot.start()
+        log.info("new robot %s", name)
+        return robot
+
+    def _backend(self, name: str):
+        """A backend for a new robot (called with self._lock held)."""
+        if self.workers == "thread":
+            return _LocalBackend(self._pipeline_factory(name))
+        backend, self._spare = self._spare, None
+        if backend is None or not backend.alive():
+            if backend is not None:
+                backend.close(0.5)
+            backend = _ProcessBackend()
+        if self.prewarm and len(self._robots) + 1 < self.max_robots:
+            self._spare = _ProcessBackend()  # Popen returns at once; the child imports meanwhile
+        return backend.assign(name, self._pipeline_factory)
+
+    # -- input ---------------------------------------------------------------------------------
+    def _on_input(self, sample: zenoh.Sample) -> None:
+        if not self._running:
+            return
+        try:
+            key = str(sample.key_expr)
+            kind = _input_kind(key)
+            if kind != "output":
+                self._accept(kind, key, sample.payload)
+        except Exception:  # nothing may escape into zenoh's thread
+            log.exception("unexpected error handling input on %s", sample.key_expr)
+
+    def _accept(self, kind: str, key: str, payload: zenoh.ZBytes) -> None:
+        robot: Optional[_Robot] = None
+        name = _robot_chunk(key)
+        msg = None
+        try:
+            with self._lock:
+                robot = self._robots.get(name) if name is not None else None
+            if robot is not None:
+                robot.note_received(kind)
+            if kind is None:
+                raise InvalidKey(f"key {key[:200]!r} is not a zenloc input key "
+                                 f"(zenloc/<robot>/odom or zenloc/<robot>/scan/<sensor>)")
+            parsed = keys.parse(key)
+            size = len(payload)
+            if size > self.max_input_bytes:
+                raise MessageTooLarge(f"{size}-byte {kind} message exceeds this service's input limit "
+                                      f"of {self.max_input_bytes} bytes")
+            msg = wire.decode(payload.to_bytes(), expected=Odometry2D if kind == "odom" else LaserScan2D)
+            if robot is None:
+                robot = self._get_or_create(parsed.robot)
+                robot.note_received(kind)
+            robot.submit(kind, msg, key, parsed.sensor)
+        except (ProtoError, ZenlocError) as exc:
+            self._refuse(robot, name, kind, key, exc, seq=getattr(msg, "seq", None))
+            if kind == "scan" and isinstance(msg, LaserScan2D) and name is not None:
+                self._ack(name, msg, accepted=False, processing_ms=0.0)
+
+    def _refuse(self, robot: Optional[_Robot], name: Optional[str], kind: Optional[str], key: str,
+                exc: BaseException, *, seq: Optional[int] = None) -> None:
+        """Count, log (rate-limited) and answer one refused input."""
+        code = getattr(exc, "code", "internal")
+        if robot is not None:
+            robot.note_rejected(kind, code)
+        else:
+            with self._lock:
+                self.unattributed[code] += 1
+        self._limiter.warning((name or "?", kind, code),
+                              f"refused {kind or 'input'} on {key[:200]!r}: [{code}] {exc}")
+        if name is None:
+            return  # no valid robot name: there is no key to answer on
+        reply = wire.encode(ErrorReply.from_exception(exc, key=key, seq=seq))
+        try:
+            if robot is not None:
+                robot.err_pub.put(reply)
+            else:
+                self.session.put(keys.errors(name), reply)
+        except Exception:
+            log.debug("could not publish error reply", exc_info=True)
+
+    def _ack(self, name: str, msg: LaserScan2D, *, accepted: bool, processing_ms: float,
+             pose: Optional[PoseEstimate2D] = None) -> None:
+        ack = ScanAck(seq=msg.seq, stamp=msg.stamp, accepted=accepted, pose=pose,
+                      processing_ms=max(0.0, float(processing_ms)))
+        with self._lock:
+            robot = self._robots.get(name)
+        try:
+            if robot is not None:
+                robot.ack_pub.put(wire.encode(ack))
+            else:
+                self.session.put(keys.ack(name), wire.encode(ack))
+        except Exception:
+            log.debug("could not publish ack", exc_info=True)
+
+    # -- queries -------------------------------------------------------------------------------
+    def _targets(self, query: zenoh.Query, key_of: Callable[[str], str]) -> tuple[list[tuple[_Robot, str]], bool]:
+        """Robots a query addresses, with the key to reply on; (targets, concrete)."""
+        qkey = str(query.key_expr)
+        if not _has_wildcard(qkey):
+            return [(self._robot(keys.parse(qkey).robot), qkey)], True
+        ke = zenoh.KeyExpr(qkey)
+        with self._lock:
+            robots = list(self._robots.values())
+        return [(r, key_of(r.name)) for r in robots if ke.intersects(key_of(r.name))], False
+
+    @staticmethod
+    def _reply_error(query: zenoh.Query, exc: BaseException) -> None:
+        try:
+            query.reply_err(wire.encode(ErrorReply.from_exception(exc, key=str(query.key_expr))))
+        except Exception:
+            log.debug("could not send error reply", exc_info=True)
+
+    def _query_failed(self, query: zenoh.Query, exc: BaseException) -> None:
+        if not isinstance(exc, (ProtoError, ZenlocError)):
+            log.exception("unexpected error answering %s", query.selector, exc_info=exc)
+        else:
+            # a client asking too early or for a robot we do not know: routine, not a warning
+            self._limiter.warning(("query", getattr(exc, "code", "internal")),
+                                  f"query {str(query.selector)[:200]!r}: [{exc.code}] {exc}", logging.INFO)
+        self._reply_error(query, exc)
+
+    def _on_pose_query(self, query: zenoh.Query) -> None:
+        try:
+            req = parse_pose_query(str(query.parameters))
+            targets, concrete = self._targets(query, keys.pose)
+            for robot, key in targets:
+                try:
+                    query.reply(key, robot.pose_reply(req.stamp))
+                except NotReady:
+                    if concrete:
+                        raise
+        except Exception as exc:
+            self._query_failed(query, exc)
+        finally:
+            query.drop()
+
+    def _on_trajectory_query(self, query: zenoh.Query) -> None:
+        try:
+            _check_no_parameters(query)
+            targets, _ = self._targets(query, keys.trajectory)
+        except Exception as exc:
+            self._query_failed(query, exc)
+            query.drop()
+            return
+        if not targets:
+            query.drop()
+            return
+        # The worker owns the pipeline; it answers between two messages. The
+        # query is finalized (dropped) once every addressed robot has replied.
+        remaining = [len(targets)]
+        lock = threading.Lock()
+
+        def answer(robot: _Robot, key: str) -> None:
+            try:
+                query.reply(key, wire.encode(robot.trajectory()))
+            except Exception as exc:
+                self._query_failed(query, exc)
+            finally:
+                with lock:
+                    remaining[0] -= 1
+                    last = remaining[0] == 0
+                if last:
+                    query.drop()
+
+        for robot, key in targets:
+            try:
+                robot.request(lambda r=robot, k=key: answer(r, k))
+            except ZenlocError as exc:
+                self._reply_error(query, exc)
+                with lock:
+                    remaining[0] -= 1
+                    last = remaining[0] == 0
+                if last:
+                    query.drop()
+
+    def _on_robot_status_query(self, query: zenoh.Query) -> None:
+        try:
+            _check_no_parameters(query)
+            targets, _ = self._targets(query, keys.robot_status)
+            for robot, key in targets:
+                query.reply(key, wire.encode(robot.status()))
+        except Exception as exc:
+            self._query_failed(query, exc)
+        finally:
+            query.drop()
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        try:
+            _check_no_parameters(query)
+            query.reply(keys.status(), wire.encode(self.status()))
+        except Exception as exc:
+            self._query_failed(query, exc)
+        finally:
+            query.drop()
+
+
+def main(conf: zenoh.Config, pipeline_config: PipelineConfig | None = None, *,
+         stop_event: Optional[threading.Event] = None, status_every: float = 30.0, **service_kwargs) -> None:
+    """Serve on a session opened from ``conf`` until ``stop_event`` is set or Ctrl-C."""
+    with zenoh.open(conf) as session:
+        with ZenlocService(pipeline_config=pipeline_config, session=session, **service_kwargs) as service:
+            service.run_forever(stop_event, status_every)
