@@ -1,0 +1,559 @@
+"""The ``zenloc`` command line.
+
+    zenloc serve   [--listen tcp/0.0.0.0:7447] [--connect EP] [--mode peer] [--config FILE.json]
+    zenloc replay  LOG [--robot NAME] [--connect tcp/127.0.0.1:7447] [--realtime]
+                   [--trajectory-out FILE.tum] [--relations FILE]
+    zenloc run     LOG [--relations FILE] [--trajectory-out FILE] [--seconds N] [--realtime]
+                   [--probe-latency] [--json FILE]
+    zenloc eval    TRAJ.tum --relations FILE
+    zenloc status  [--connect EP] [--robot NAME]
+
+Errors end the command with one line on stderr (``zenloc: error: ...``) and an
+exit code from one table (see ``exit_code``):
+
+    0 ok · 1 internal error · 2 bad input or usage · 3 backpressure · 4 not ready ·
+    5 service unavailable (zenoh) · 6 data error (missing/unreadable file) · 130 interrupted
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import re
+import resource
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+import typer
+from pydantic import ValidationError
+from rich.console import Console
+from rich.table import Table
+
+from proto.errors import ProtoError
+
+from .errors import BadInput, DataError, ZenlocError
+
+__all__ = ["app", "exit_code", "CARTOGRAPHER_PUBLISHED", "relations_within"]
+
+app = typer.Typer(
+    name="zenloc",
+    help="Factor-graph localization over zenoh: 2D laser + odometry in, fused poses out.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+console = Console()
+err_console = Console(stderr=True)
+log = logging.getLogger("zenloc.cli")
+
+#: Cartographer's published relation errors (Hess et al. 2016, Table I): m and deg, mean ± std
+CARTOGRAPHER_PUBLISHED = {
+    "intel": {"trans_mean": 0.0229, "trans_std": 0.0239, "rot_mean_deg": 0.453, "rot_std_deg": 1.335},
+    "fr079": {"trans_mean": 0.0452, "trans_std": 0.0354, "rot_mean_deg": 0.538, "rot_std_deg": 0.718},
+}
+
+EXIT_INTERNAL = 1
+EXIT_BAD_INPUT = BadInput.exit_code
+EXIT_UNAVAILABLE = 5
+EXIT_DATA = DataError.exit_code
+EXIT_INTERRUPTED = 130
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def exit_code(exc: BaseException) -> tuple[int, str]:
+    """(exit code, one-line message) for any exception: the one place errors map to codes."""
+    import zenoh  # noqa: PLC0415 (keep `zenloc eval` light)
+
+    if isinstance(exc, ZenlocError):
+        return exc.exit_code, str(exc) or type(exc).__name__
+    if isinstance(exc, ProtoError):
+        return EXIT_BAD_INPUT, f"[{exc.code}] {exc}"
+    if isinstance(exc, ValidationError):
+        first = exc.errors(include_url=False)[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or exc.title
+        return EXIT_BAD_INPUT, f"invalid {exc.title}: {where}: {first.get('msg')}"
+    if isinstance(exc, zenoh.ZError):
+        return EXIT_UNAVAILABLE, f"zenoh: {exc}"
+    if isinstance(exc, FileNotFoundError):
+        return EXIT_DATA, f"file not found: {exc.filename or exc}"
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED, "interrupted"
+    return EXIT_INTERNAL, f"internal error: {type(exc).__name__}: {exc}"
+
+
+@contextlib.contextmanager
+def _handled() -> Iterator[None]:
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except (Exception, KeyboardInterrupt) as exc:
+        code, message = exit_code(exc)
+        if code == EXIT_INTERNAL:
+            log.debug("internal error", exc_info=exc)
+        err_console.print(f"zenloc: error: {message}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(code) from None
+
+
+def _setup_logging(level: str, rich_output: bool = True) -> None:
+    import zenoh  # noqa: PLC0415
+
+    zenoh.try_init_log_from_env()  # RUST_LOG=... for zenoh's own logs
+    numeric = logging.getLevelName(level.upper())
+    if not isinstance(numeric, int):
+        raise BadInput(f"unknown log level {level!r} (use DEBUG, INFO, WARNING or ERROR)")
+    if rich_output:
+        from rich.logging import RichHandler  # noqa: PLC0415
+
+        handler: logging.Handler = RichHandler(console=err_console, show_path=False, show_time=False)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+    else:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(numeric)
+
+
+# --------------------------------------------------------------------------- data loading
+
+
+def _need_file(path: Path, what: str) -> Path:
+    if not path.exists():
+        raise DataError(f"{what} not found: {path}")
+    if not path.is_file():
+        raise DataError(f"{what} is not a file: {path}")
+    return path
+
+
+def _read_log(path: Path, seconds: Optional[float]):
+    from .carmen import read_carmen  # noqa: PLC0415
+
+    _need_file(path, "log")
+    if seconds is not None and seconds <= 0:
+        raise BadInput("--seconds must be > 0")
+    try:
+        data = read_carmen(path, max_seconds=seconds)
+    except (OSError, EOFError, ValueError) as exc:
+        raise DataError(f"cannot read log {path}: {exc}") from None
+    if not data.scans:
+        raise DataError(f"log {path} has no laser scans")
+    return data
+
+
+def _read_relations(path: Path) -> np.ndarray:
+    from .metrics import load_relations  # noqa: PLC0415
+
+    _need_file(path, "relations file")
+    try:
+        return load_relations(path)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"cannot read relations {path}: {exc}") from None
+
+
+def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from .metrics import read_tum  # noqa: PLC0415
+
+    _need_file(path, "trajectory")
+    try:
+        stamps, poses = read_tum(path)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"cannot read TUM trajectory {path}: {exc}") from None
+    if not len(stamps):
+        raise DataError(f"trajectory {path} is empty")
+    return stamps, poses
+
+
+def _write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    from .metrics import write_tum  # noqa: PLC0415
+
+    try:
+        write_tum(path, stamps, poses)
+    except OSError as exc:
+        raise DataError(f"cannot write {path}: {exc}") from None
+
+
+def relations_within(relations: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Relations whose two stamps both lie within the span of ``stamps``."""
+    lo, hi = float(np.min(stamps)), float(np.max(stamps))
+    t1, t2 = relations[:, 0], relations[:, 1]
+    return relations[(t1 >= lo) & (t1 <= hi) & (t2 >= lo) & (t2 <= hi)]
+
+
+def _evaluate(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray):
+    from .metrics import MissingPoseError, relation_error  # noqa: PLC0415
+
+    if not len(relations):
+        raise DataError("no ground-truth relation falls within the trajectory's time span")
+    try:
+        return relation_error(stamps, poses, relations)
+    except MissingPoseError as exc:
+        raise DataError(f"trajectory does not cover the relations: {exc.args[0] if exc.args else exc}") from None
+
+
+def _dataset(path: Path) -> str:
+    return path.name.split(".")[0].lower()
+
+
+def _default_robot(path: Path) -> str:
+    name = re.sub(r"[^A-Za-z0-9_-]", "_", path.name.split(".")[0])[:64]
+    return name or "robot"
+
+
+def _metric_dict(e) -> dict:
+    return {"trans_mean": e.trans_mean, "trans_std": e.trans_std, "rot_mean_deg": e.rot_mean_deg,
+            "rot_std_deg": e.rot_std_deg, "count": e.count}
+
+
+# --------------------------------------------------------------------------- progress
+
+
+@contextlib.contextmanager
+def _progress(total: int, label: str, enabled: bool = True) -> Iterator[Callable[[int, int], None]]:
+    if not enabled:
+        yield lambda done, total: None
+        return
+    from rich.progress import (  # noqa: PLC0415
+        BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("scans acked"), TimeElapsedColumn(), TimeRemainingColumn(),
+                  console=err_console, transient=False) as bar:
+        task = bar.add_task(label, total=total)
+
+        def update(done: int, _total: int) -> None:
+            bar.update(task, completed=done)
+
+        yield update
+
+
+def _latency_summary(result) -> Optional[dict]:
+    lat = result.pose_latency_ms
+    if lat is None:
+        return None
+    out = {"count": int(len(lat)), "errors": result.pose_probe_errors, "timeouts": result.pose_probe_timeouts}
+    if len(lat):
+        out.update(p50=float(np.percentile(lat, 50)), p99=float(np.percentile(lat, 99)), max=float(lat.max()))
+    return out
+
+
+def _fmt_metric(m: dict) -> tuple[str, str]:
+    return (f"{m['trans_mean']:.4f} ± {m['trans_std']:.4f}", f"{m['rot_mean_deg']:.3f} ± {m['rot_std_deg']:.3f}")
+
+
+def _print_accuracy(rows: list[tuple[str, dict, str]]) -> None:
+    table = Table(title="relation error (Kümmerle et al. 2009)")
+    table.add_column("", no_wrap=True)
+    table.add_column("translation (m)", justify="right", no_wrap=True)
+    table.add_column("rotation (deg)", justify="right", no_wrap=True)
+    table.add_column("relations", justify="right")
+    for label, m, count in rows:
+        table.add_row(label, *_fmt_metric(m), count)
+    console.print(table)
+
+
+def _print_replay_summary(result, figures: dict) -> None:
+    table = Table(title=f"replay of robot {result.robot!r}", show_header=False)
+    table.add_column("")
+    table.add_column("", justify="right")
+    table.add_row("scans acked / total", f"{result.scans_acked} / {result.scans_total}")
+    table.add_row("scans refused", str(result.scans_refused))
+    table.add_row("odometry sent", str(result.odom_sent))
+    errs = result.errors_by_code()
+    table.add_row("error replies", ", ".join(f"{k}: {v}" for k, v in sorted(errs.items())) or "0")
+    table.add_row("wall clock", f"{result.wall_s:.1f} s")
+    table.add_row("data duration", f"{result.data_s:.1f} s")
+    table.add_row("speed-up", f"{result.speedup:.1f}x real time")
+    if len(result.processing_ms):
+        table.add_row("service time per scan", f"{result.processing_ms.mean():.1f} ms mean, "
+                      f"{np.percentile(result.processing_ms, 99):.1f} ms p99")
+    if "peak_rss_mb" in figures:
+        table.add_row("peak RSS", f"{figures['peak_rss_mb']:.0f} MB (service + replay "
+                      f"{figures['peak_rss_main_mb']:.0f}, pipeline process {figures['peak_rss_pipeline_mb']:.0f})")
+    lat = figures.get("pose_latency_ms")
+    if lat is not None:
+        extra = f"; {lat['errors']} not answered yet" if lat["errors"] else ""
+        extra += f"; {lat['timeouts']} timed out" if lat["timeouts"] else ""
+        if lat["count"]:
+            table.add_row("pose query p50 / p99", f"{lat['p50']:.2f} / {lat['p99']:.2f} ms "
+                          f"({lat['count']} queries{extra})")
+        else:
+            table.add_row("pose query", f"no successful query{extra}")
+    console.print(table)
+
+
+def _report(result, log_path: Path, relations: Optional[np.ndarray], figures: dict,
+            trajectory_out: Optional[Path], partial: bool) -> None:
+    if trajectory_out is not None:
+        _write_tum(trajectory_out, result.stamps, result.poses)
+        figures["trajectory_out"] = str(trajectory_out)
+    if relations is not None:
+        if not len(result.stamps):
+            raise DataError("the service accepted no scan: nothing to evaluate")
+        rel = relations_within(relations, result.stamps)
+        ours = _evaluate(result.stamps, result.poses, rel)
+        odom = _evaluate(result.stamps, result.odom_poses, rel)
+        figures["zenloc"], figures["odometry"] = _metric_dict(ours), _metric_dict(odom)
+        rows = [("zenloc", figures["zenloc"], str(ours.count)),
+                ("odometry alone", figures["odometry"], str(odom.count))]
+        published = CARTOGRAPHER_PUBLISHED.get(_dataset(log_path))
+        if published is not None:
+            figures["cartographer_published"] = dict(published)
+            rows.append(("Cartographer (paper)", published, "-"))
+        _print_accuracy(rows)
+        if published is not None and partial:
+            console.print("Cartographer: figures published for the whole log (Hess et al. 2016), "
+                          "not this segment", style="dim", highlight=False)
+    _print_replay_summary(result, figures)
+
+
+def _figures(result, log_path: Path, seconds: Optional[float]) -> dict:
+    out = {
+        "log": str(log_path),
+        "robot": result.robot,
+        "seconds": seconds,
+        "scans_total": result.scans_total,
+        "scans_sent": result.scans_sent,
+        "scans_acked": result.scans_acked,
+        "scans_refused": result.scans_refused,
+        "odom_sent": result.odom_sent,
+        "errors": result.errors_by_code(),
+        "wall_s": result.wall_s,
+        "duration_s": result.data_s,
+        "speedup": result.speedup,
+    }
+    if len(result.processing_ms):
+        out["processing_ms"] = {"mean": float(result.processing_ms.mean()),
+                                "p99": float(np.percentile(result.processing_ms, 99))}
+    out["pose_latency_ms"] = _latency_summary(result)
+    return out
+
+
+def _peak_rss(figures: dict) -> None:
+    """Peak RSS of this process and of the largest finished child (the robot's pipeline
+    process); ``peak_rss_mb`` is their sum, an upper bound of the run's footprint."""
+    kib = 1024.0  # ru_maxrss is in KiB on Linux
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kib
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kib
+    figures.update(peak_rss_mb=own + child, peak_rss_main_mb=own, peak_rss_pipeline_mb=child)
+
+
+def _write_json(path: Path, figures: dict) -> None:
+    try:
+        path.write_text(json.dumps(figures, indent=2) + "\n")
+    except OSError as exc:
+        raise DataError(f"cannot write {path}: {exc}") from None
+
+
+# --------------------------------------------------------------------------- commands
+
+
+@app.command()
+def serve(
+    listen: Optional[list[str]] = typer.Option(None, "--listen", help="endpoint to listen on (repeatable); "
+                                               "default tcp/0.0.0.0:7447"),
+    connect: Optional[list[str]] = typer.Option(None, "--connect", help="endpoint to connect to (repeatable)"),
+    mode: Optional[str] = typer.Option(None, "--mode", help="zenoh mode: peer, client or router (default: peer)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="service config JSON (zenoh, pipeline, "
+                                          "max_queue, ...); flags override it"),
+    scouting: Optional[bool] = typer.Option(None, "--scouting/--no-scouting",
+                                            help="UDP multicast discovery (default: off)"),
+    max_queue: Optional[int] = typer.Option(None, "--max-queue", help="messages queued per robot (default: 256)"),
+    status_every: Optional[float] = typer.Option(None, "--status-every", help="seconds between status lines"),
+    log_level: str = typer.Option("INFO", "--log-level"),
+) -> None:
+    """Run the localization service until Ctrl-C or SIGTERM."""
+    with _handled():
+        _setup_logging(log_level, rich_output=False)
+        from .server import ServiceConfig, ZenlocService  # noqa: PLC0415
+
+        cfg = ServiceConfig()
+        if config is not None:
+            _need_file(config, "config file")
+            try:
+                cfg = ServiceConfig.model_validate_json(config.read_text())
+            except OSError as exc:
+                raise DataError(f"cannot read {config}: {exc}") from None
+            except ValidationError as exc:
+                raise BadInput(f"invalid config {config}: {_first_problem(exc)}") from None
+        z = cfg.zenoh.model_dump()
+        if listen:
+            z["listen"] = listen
+        if connect:
+            z["connect"] = connect
+        if mode is not None:
+            z["mode"] = mode
+        if scouting is not None:
+            z["multicast_scouting"] = scouting
+        updates = {"zenoh": z}
+        if max_queue is not None:
+            updates["max_queue"] = max_queue
+        if status_every is not None:
+            updates["status_every"] = status_every
+        try:
+            cfg = ServiceConfig.model_validate({**cfg.model_dump(), **updates})
+        except ValidationError as exc:
+            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+
+        stop = threading.Event()
+
+        def on_signal(signum, _frame) -> None:
+            log.info("%s received: stopping", signal.Signals(signum).name)
+            stop.set()
+
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
+                               max_input_bytes=cfg.max_input_bytes) as service:
+                service.run_forever(stop, cfg.status_every)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+
+def _first_problem(exc: ValidationError) -> str:
+    first = exc.errors(include_url=False)[0]
+    return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"
+
+
+@app.command()
+def replay(
+    log_path: Path = typer.Argument(..., metavar="LOG", help="CARMEN log (.clf, .gz or .bz2)"),
+    robot: Optional[str] = typer.Option(None, "--robot", help="robot name (default: from the log's file name)"),
+    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
+                                                "(default: tcp/127.0.0.1:7447)"),
+    mode: str = typer.Option("peer", "--mode", help="zenoh mode of this session: peer or client"),
+    realtime: bool = typer.Option(False, "--realtime", help="pace by the log's stamps"),
+    seconds: Optional[float] = typer.Option(None, "--seconds", help="replay only the first N s of the log"),
+    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM)"),
+    relations: Optional[Path] = typer.Option(None, "--relations", help="ground-truth relations to evaluate on"),
+    window: int = typer.Option(8, "--window", min=1, help="scans in flight before waiting for acks"),
+    timeout: float = typer.Option(30.0, "--timeout", help="seconds to wait for an ack or the service"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures as JSON"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
+    log_level: str = typer.Option("WARNING", "--log-level"),
+) -> None:
+    """Replay a CARMEN log to a running service; print and save the result."""
+    with _handled():
+        _setup_logging(log_level)
+        from .replay import replay_carmen  # noqa: PLC0415
+        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+
+        data = _read_log(log_path, seconds)
+        rel = _read_relations(relations) if relations is not None else None
+        name = robot or _default_robot(log_path)
+        try:
+            settings = ZenohSettings(mode=mode, connect=connect or DEFAULT_CONNECT)
+        except ValidationError as exc:
+            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        with open_session(settings) as session, _progress(len(data.scans), f"replay {name}", progress) as update:
+            result = replay_carmen(session, name, data, realtime=realtime, window=window, timeout=timeout,
+                                   connect_timeout=min(timeout, 10.0), progress=update)
+        figures = _figures(result, log_path, seconds)
+        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
+        if json_out is not None:
+            _write_json(json_out, figures)
+
+
+@app.command()
+def run(
+    log_path: Path = typer.Argument(..., metavar="LOG", help="CARMEN log (.clf, .gz or .bz2)"),
+    relations: Optional[Path] = typer.Option(None, "--relations", help="ground-truth relations to evaluate on"),
+    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM)"),
+    seconds: Optional[float] = typer.Option(None, "--seconds", help="only the first N s of the log"),
+    realtime: bool = typer.Option(False, "--realtime", help="pace by the log's stamps"),
+    probe_latency: bool = typer.Option(False, "--probe-latency", help="query the pose every 20 ms meanwhile"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures as JSON"),
+    robot: Optional[str] = typer.Option(None, "--robot", help="robot name (default: from the log's file name)"),
+    window: int = typer.Option(8, "--window", min=1, help="scans in flight before waiting for acks"),
+    timeout: float = typer.Option(60.0, "--timeout", help="seconds to wait for an ack"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
+    log_level: str = typer.Option("WARNING", "--log-level"),
+) -> None:
+    """Service and replay in one process, over two zenoh sessions on loopback."""
+    with _handled():
+        _setup_logging(log_level)
+        from .replay import replay_carmen  # noqa: PLC0415
+        from .server import ZenlocService  # noqa: PLC0415
+        from .session import loopback_pair, open_session  # noqa: PLC0415
+
+        _need_file(log_path, "log")
+        if relations is not None:
+            _need_file(relations, "relations file")
+        name = robot or _default_robot(log_path)
+        service_settings, robot_settings = loopback_pair()
+        # the service first: its spare pipeline process imports while the log is read
+        with ZenlocService(service_settings) as service, open_session(robot_settings) as session:
+            data = _read_log(log_path, seconds)
+            rel = _read_relations(relations) if relations is not None else None
+            with _progress(len(data.scans), f"zenloc {name}", progress) as update:
+                result = replay_carmen(session, name, data, realtime=realtime, window=window, timeout=timeout,
+                                       progress=update, probe_latency=probe_latency)
+            status = service.robot_status(name)
+        figures = _figures(result, log_path, seconds)
+        figures["keyframes"] = status.keyframes
+        figures["loop_closures"] = {"accepted": status.loop_closures_accepted,
+                                    "rejected": status.loop_closures_rejected}
+        _peak_rss(figures)
+        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
+        console.print(f"{status.keyframes} keyframes, loop closures {status.loop_closures_accepted} accepted / "
+                      f"{status.loop_closures_rejected} rejected", highlight=False)
+        if json_out is not None:
+            _write_json(json_out, figures)
+
+
+@app.command("eval")
+def eval_cmd(
+    trajectory: Path = typer.Argument(..., metavar="TRAJ.tum", help="TUM trajectory (t x y z qx qy qz qw)"),
+    relations: Path = typer.Option(..., "--relations", help="ground-truth relations file"),
+    within_span: bool = typer.Option(False, "--within-span",
+                                     help="only relations inside the trajectory's time span"),
+) -> None:
+    """Relation error of any TUM trajectory."""
+    with _handled():
+        stamps, poses = _read_tum(trajectory)
+        rel = _read_relations(relations)
+        if within_span:
+            rel = relations_within(rel, stamps)
+        e = _evaluate(stamps, poses, rel)
+        console.print(f"{trajectory.name}: {e.row()}", highlight=False)
+
+
+@app.command()
+def status(
+    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
+                                                "(default: tcp/127.0.0.1:7447)"),
+    robot: Optional[str] = typer.Option(None, "--robot", help="only this robot"),
+    timeout: float = typer.Option(5.0, "--timeout"),
+) -> None:
+    """Query a running service's status."""
+    with _handled():
+        from proto import keys  # noqa: PLC0415
+        from proto.models import RobotStatus, ServiceStatus  # noqa: PLC0415
+
+        from .replay import query_one  # noqa: PLC0415
+        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+
+        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+            if robot is not None:
+                robots = [query_one(session, keys.robot_status(robot), RobotStatus, timeout)]
+                head = ""
+            else:
+                st = query_one(session, keys.status(), ServiceStatus, timeout)
+                robots = st.robots
+                head = f"zenloc {st.version}, up {st.uptime_s:.0f} s, {len(robots)} robots"
+        if head:
+            console.print(head, highlight=False)
+        for r in robots:
+            console.print_json(r.model_dump_json())
+
+
+def main() -> None:  # pragma: no cover - console entry point alternative
+    app(prog_name="zenloc")
