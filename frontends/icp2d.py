@@ -25,7 +25,7 @@ class ICPConfig(BaseModel):
     min_correspondence: float = Field(0.1, gt=0, description="final gate (m)")
     huber: float = Field(0.03, gt=0, description="Huber threshold on point-to-line residual (m)")
     tolerance_xy: float = Field(1e-4, gt=0)
-    tolerance_theta: float = Field(1e-5, gt=0)
+    tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
     # Residuals of neighbouring beams are not independent (the wall's texture, the
     # reference's own noise, beam discretization): on the Intel and FR079
@@ -97,6 +97,7 @@ class PointToLineICP:
         # tighten; a good guess needs a few iterations per level, not a fixed count.
         levels = list(np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels))
         level = 0
+        prev = None
         while it < cfg.max_iterations:
             it += 1
             gate = levels[level]
@@ -116,10 +117,19 @@ class PointToLineICP:
                 delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
             except np.linalg.LinAlgError:
                 break
+            scale = 1.0 if level == len(levels) - 1 else 10.0
+            # A point crossing the gate back and forth makes steps that undo each
+            # other: stop half way, at the middle of the cycle.
+            cycling = prev is not None and np.hypot(*(delta[:2] + prev[:2])) < cfg.tolerance_xy * scale \
+                and abs(delta[2] + prev[2]) < cfg.tolerance_theta * scale
+            if cycling:
+                delta = delta / 2
             pose[:2] += delta[:2]
             pose[2] = wrap(pose[2] + delta[2])
-            scale = 1.0 if level == len(levels) - 1 else 10.0
-            if np.hypot(delta[0], delta[1]) < cfg.tolerance_xy * scale and abs(delta[2]) < cfg.tolerance_theta * scale:
+            prev = delta
+            if cycling or (np.hypot(delta[0], delta[1]) < cfg.tolerance_xy * scale
+                           and abs(delta[2]) < cfg.tolerance_theta * scale):
+                prev = None
                 if level == len(levels) - 1:
                     converged = True
                     break

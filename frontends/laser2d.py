@@ -35,8 +35,10 @@ class Laser2DConfig(BaseModel):
     normal_radius: float = Field(0.5, gt=0)
     # Odometry noise for scans the matcher could not place (per metre / per radian).
     odometry_fallback_sigma: tuple[float, float] = (0.2, 0.2)
-    # Odometry between consecutive scans as the matcher's prior (per metre / per radian).
-    odometry_prior_sigma: tuple[float, float] = (0.2, 0.2)
+    # Odometry between consecutive scans as the matcher's prior (per metre / per
+    # radian). Off by default: on Intel and FR079 the scans alone match better
+    # (FR079's short relations: 0.058 m with a (0.2, 0.2) prior, 0.022 m without).
+    odometry_prior_sigma: tuple[float, float] | None = None
     icp: ICPConfig = ICPConfig()
 
 
@@ -107,10 +109,12 @@ class Laser2DFrontend:
         guess = compose(self._last_local, motion)
         match = None
         if len(points) >= cfg.min_points:
-            # Odometry since the last scan as a soft prior (world-additive covariance).
-            c, s = np.cos(guess[2]), np.sin(guess[2])
-            B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-            prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
+            prior = None
+            if cfg.odometry_prior_sigma is not None:
+                # Odometry since the last scan as a soft prior (world-additive covariance).
+                c, s = np.cos(guess[2]), np.sin(guess[2])
+                B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+                prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
             match = self.matcher.match(self._reference, points, guess, prior_covariance=prior)
             if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):
                 match = None

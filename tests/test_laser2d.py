@@ -1,0 +1,66 @@
+import numpy as np
+
+from frontends.laser2d import Laser2DConfig, Laser2DFrontend
+from frontends.loop_closure import LoopVerifier
+from frontends.scan2d import make_scan_points, ranges_to_points
+from frontends.se2 import between, compose
+from tests.sim2d import box_room, cast
+
+ANGLES = np.radians(np.arange(-90, 90, 1.0))
+WALLS = np.vstack([box_room(12, 8), [[4, 0, 4, 3], [8, 8, 8, 5], [0, 4, 2, 4], [6, 3, 7, 3]]])
+
+
+def _points(pose, seed):
+    r = cast(WALLS, pose, ANGLES, 30, 0.01, np.random.default_rng(seed)).astype(np.float32)
+    return ranges_to_points(r, ANGLES[0], np.radians(1.0), 0.0, 30.0)
+
+
+def _drive(n=60):
+    return np.array([[2.0 + 0.05 * k, 2.0 + 0.02 * k, 0.01 * k] for k in range(n)])
+
+
+def test_frontend_tracks_with_biased_odometry_and_makes_keyframes():
+    truth = _drive()
+    odom = truth.copy()
+    odom[:, 2] *= 1.3                     # odometry over-estimates rotation
+    fe = Laser2DFrontend(Laser2DConfig(keyframe_distance=0.3))
+    kf_pose, est = {}, []
+    results = [fe.process(_points(p, k), o, float(k)) for k, (p, o) in enumerate(zip(truth, odom))]
+    for r in results:
+        if r.new_keyframe is not None:
+            kf_pose[r.new_keyframe.key] = r.new_keyframe.local_pose
+        est.append(compose(kf_pose[r.anchor], r.relative))
+    est = np.array(est)
+    rel_truth = between(truth[0], truth[-1])
+    rel_est = between(est[0], est[-1])
+    assert np.hypot(*(rel_est[:2] - rel_truth[:2])) < 0.03
+    assert abs(rel_est[2] - rel_truth[2]) < np.radians(0.5)
+    factors = [r.factor for r in results if r.factor is not None]
+    # ~3.2 m travelled, a keyframe every 0.3 m
+    assert 8 <= len(factors) <= 14
+    assert all(f.kind == "scan" and f.to_key == f.from_key + 1 for f in factors)
+    assert fe.fallbacks == 0
+
+
+def test_an_unmatchable_scan_falls_back_to_odometry():
+    fe = Laser2DFrontend()
+    fe.process(_points((2, 2, 0), 0), (2, 2, 0), 0.0)
+    r = fe.process(np.zeros((3, 2)), (2.1, 2, 0), 1.0)     # too few points to match
+    assert r.match is None and fe.fallbacks == 1
+    assert np.allclose(r.relative, [0.1, 0, 0])
+
+
+def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
+    v = LoopVerifier()
+    ref = make_scan_points(_points((3.0, 2.0, 0.0), 1))
+    cur = make_scan_points(_points((3.4, 2.3, 0.2), 2))
+    truth = between(np.array([3.0, 2.0, 0.0]), np.array([3.4, 2.3, 0.2]))
+    guess = truth + np.array([0.4, -0.3, np.radians(8)])      # drift the search must absorb
+    ok = v.verify(0, [(np.zeros(3), ref)], 1, cur, guess)
+    assert ok.accepted, ok.reason
+    assert np.hypot(*(ok.factor.delta[:2] - truth[:2])) < 0.02
+    assert ok.factor.kind == "loop" and ok.factor.robust
+    # A scan from elsewhere in a different room does not verify.
+    other = np.array([[x, y] for x in np.linspace(-3, 3, 60) for y in (-1.0, 1.5)])
+    bad = v.verify(0, [(np.zeros(3), ref)], 1, make_scan_points(other), truth)
+    assert not bad.accepted
