@@ -81,6 +81,12 @@ def query_trajectory(session: zenoh.Session, robot: str, timeout: float = 30.0) 
     return query_one(session, keys.trajectory(robot), Trajectory2D, timeout)
 
 
+def _matching(pub: zenoh.Publisher) -> bool:
+    """Whether ``pub`` has a subscriber (zenoh returns a MatchingStatus, not a bool)."""
+    status = pub.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 def wait_for_service(session: zenoh.Session, timeout: float = 10.0,
                      publishers: tuple[zenoh.Publisher, ...] = ()) -> None:
     """Until zenloc/status answers and ``publishers`` have a subscriber; else ServiceUnavailable."""
@@ -90,7 +96,7 @@ def wait_for_service(session: zenoh.Session, timeout: float = 10.0,
         remaining = deadline - time.monotonic()
         try:
             query_one(session, keys.status(), ServiceStatus, timeout=max(0.2, min(1.0, remaining)))
-            if all(p.matching_status for p in publishers):
+            if all(_matching(p) for p in publishers):
                 return
             last = ServiceUnavailable("service answers but does not subscribe to our keys yet")
         except ServiceUnavailable as exc:

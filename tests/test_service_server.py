@@ -274,3 +274,14 @@ def test_stop_is_idempotent_and_refuses_late_input(harness):
     h.service.stop()
     h.service.stop()
     assert h.service.robots == ["r1"]
+
+
+def test_wait_for_service_needs_a_subscriber_for_each_publisher(harness):
+    from service.errors import ServiceUnavailable
+    from service.replay import wait_for_service
+
+    h = harness()
+    with h.client.declare_publisher(keys.odom("r1")) as ours, h.client.declare_publisher("elsewhere/x") as other:
+        wait_for_service(h.client, 5.0, (ours,))
+        with pytest.raises(ServiceUnavailable, match="does not subscribe"):
+            wait_for_service(h.client, 0.5, (ours, other))
