@@ -514,12 +514,11 @@ class _Robot:
                 elif self.queue and not (self.stopping and self.discard):
                     item = self.queue.popleft()
                 else:
-                    if self.queue:
-                        log.info("robot %s: discarding %d queued messages at shutdown", self.name, len(self.queue))
-                        self.queue.clear()
+                    discarded = list(self.queue)
+                    self.queue.clear()
                     self.exited = True
                     self.cond.notify_all()
-                    return
+                    break
                 self.busy = True
             try:
                 if callable(item):
@@ -533,6 +532,14 @@ class _Robot:
                 with self.cond:
                     self.busy = False
                     self.cond.notify_all()
+        if discarded:
+            # not silent either: each gets its error reply (and each scan its ack)
+            log.info("robot %s: discarding %d queued messages at shutdown", self.name, len(discarded))
+            exc = ServiceUnavailable("the service is shutting down; message discarded unprocessed")
+            for kind, msg, key in discarded:
+                self.service._refuse(self, self.name, kind, key, exc, seq=getattr(msg, "seq", None))
+                if kind == "scan":
+                    self.service._ack(self.name, msg, accepted=False, processing_ms=0.0)
 
     def _failed(self, kind: str, key: str, exc: BaseException, seq: Optional[int] = None) -> None:
         if isinstance(exc, WorkerFailed) or not isinstance(exc, (ZenlocError, ProtoError)):

@@ -103,6 +103,8 @@ def _pose(client):
 
 def test_stop_discards_queued_messages_with_a_log_line(harness, caplog):
     h = harness(pipeline_factory=slow_for_some)
+    poses = h.collect(keys.pose("slow1"), PoseEstimate2D)
+    errors = h.errors("slow1")
     for i in range(20):
         h.send("slow1", odom(i))
     assert wait_until(lambda: "slow1" in h.service.robots and
@@ -112,6 +114,10 @@ def test_stop_discards_queued_messages_with_a_log_line(harness, caplog):
         h.service.stop()
     assert time.monotonic() - t0 < 2.0
     assert any("discarding" in r.getMessage() and "slow1" in r.getMessage() for r in caplog.records)
+    # and not silently: every discarded message got its error reply
+    discarded = errors.wait_count(1, timeout=2)
+    assert all(e.code == "unavailable" for e in discarded)
+    assert wait_until(lambda: len(poses.snapshot()) + len(errors.snapshot()) == 20, timeout=2)
 
 
 def test_stop_can_drain_the_queues(harness):
