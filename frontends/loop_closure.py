@@ -27,6 +27,9 @@ class LoopConfig(BaseModel):
     min_inlier_ratio: float = Field(0.75, ge=0, le=1)
     max_rmse: float = Field(0.05, gt=0, description="point-to-line rmse of an accepted match (m)")
     min_score: float = Field(0.55, ge=0, le=1, description="correlative score needed")
+    # Cartographer weighs loops ~10x below local links; measured here: full Intel
+    # 0.0229 ± 0.0699 m with 1, 0.0188 ± 0.0438 m with 10 (FR079 unchanged).
+    covariance_inflation: float = Field(10.0, ge=1.0, description="loop factor covariance / match covariance")
     max_sigma: float = Field(0.025, gt=0, description="largest position sigma of an accepted match (m)")
     correlative: CorrelativeConfig = CorrelativeConfig()
     icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.08)
@@ -75,7 +78,10 @@ class LoopVerifier:
             used_search = True
         if problem is not None:
             return LoopVerdict(False, problem, None, match, score)
-        factor = RelativePoseFactor(key_j, key_k, match.pose, match.covariance, "loop", robust=True,
+        # A loop's error is not the local matcher's: the submap's keyframes carry the
+        # graph's own error, so a loop weighs less than a link of the local chain.
+        factor = RelativePoseFactor(key_j, key_k, match.pose, match.covariance * cfg.covariance_inflation,
+                                    "loop", robust=True,
                                     source="correlative+icp" if used_search else "icp")
         return LoopVerdict(True, "ok", factor, match, score)
 

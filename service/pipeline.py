@@ -21,7 +21,7 @@ from frontends.loop_closure import LoopConfig, LoopVerifier, relative_submap
 from frontends.scan2d import ScanPoints
 from frontends.se2 import adjoint, between, compose
 from graph.fuser import FuserConfig, PoseFuser
-from graph.loops import LoopSearchConfig, loop_candidates
+from graph.loops import ConsistencyConfig, LoopConsistency, LoopSearchConfig, loop_candidates
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
 from .errors import NotReady, TimeBackwards
@@ -34,6 +34,7 @@ class PipelineConfig(BaseModel):
     graph: GraphConfig = GraphConfig()
     loop_search: LoopSearchConfig = LoopSearchConfig()
     loop: LoopConfig = LoopConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
     fuser: FuserConfig = FuserConfig()
     odometry_sigma: tuple[float, float] = Field((0.1, 0.1), description="odometry factor noise per m / per rad")
     # The local matcher already uses odometry as its prior, so a second odometry
@@ -73,6 +74,7 @@ class RobotPipeline:
         self.frontend = Laser2DFrontend(self.config.laser)
         self.graph = PoseGraph2D(self.config.graph)
         self.verifier = LoopVerifier(self.config.loop)
+        self.consistency = LoopConsistency(self.config.consistency)
         self.fuser = PoseFuser(self.config.fuser)
         self.odometry = PoseHistory()
         self.fused = PoseHistory()
@@ -176,6 +178,7 @@ class RobotPipeline:
         factors = []
         rejected = 0
         half = self.config.loop_submap_half
+        expired_before = self.consistency.expired
         for j in rows:
             lo, hi = max(0, j - half), min(row - self.config.loop_search.min_separation + 1, j + half + 1)
             neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, max(hi, j + 1))]
@@ -186,7 +189,7 @@ class RobotPipeline:
             verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess,
                                            guess_covariance=prior)
             if verdict.accepted:
-                factors.append(verdict.factor)
+                factors.extend(self.consistency.offer(verdict.factor, poses, row))
             else:
                 rejected += 1
             if self.loop_log is not None:
@@ -194,6 +197,7 @@ class RobotPipeline:
                                       guess, verdict))
         if factors:
             self.graph.add_factors(factors)
+        rejected += self.consistency.expired - expired_before
         self.loops_accepted += len(factors)
         self.loops_rejected += rejected
         return len(factors), rejected
