@@ -1,12 +1,12 @@
-"""End to end on real data: the first 180 s of the Intel Research Lab log, replayed by a
-robot session to the service session over zenoh on loopback, scored on the ground truth."""
+"""End to end on real data: the first 400 s of the Intel Research Lab log (its first loop
+relations start near 360 s), replayed by a robot session to the service session over
+zenoh on loopback, scored on the ground truth."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from service.carmen import read_carmen
 from service.cli import relations_within
 from service.metrics import load_relations, relation_error
 from service.replay import replay_carmen
@@ -14,16 +14,10 @@ from service.server import ZenlocService
 from service.session import loopback_pair, open_session
 
 
-@pytest.fixture(scope="module")
-def intel_180(data_dir):
-    return read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=180)
-
-
 @pytest.mark.integration
 @pytest.mark.realdata
 @pytest.mark.timeout(300)
-def test_intel_first_180_s_beats_odometry(intel_180, data_dir):
-    intel_head = intel_180
+def test_intel_first_400_s_beats_odometry(intel_head, data_dir):
     service_settings, robot_settings = loopback_pair()
     with ZenlocService(service_settings) as service, open_session(robot_settings) as session:
         result = replay_carmen(session, "intel", intel_head, window=8, timeout=60, probe_latency=True)
@@ -44,10 +38,9 @@ def test_intel_first_180_s_beats_odometry(intel_180, data_dir):
     ours = relation_error(result.stamps, result.poses, relations)
     odometry = relation_error(result.stamps, result.odom_poses, relations)
     print(f"\nzenloc   {ours.row()}\nodometry {odometry.row()}")
-    # The relations of this segment are short, so odometry's translation error stays small
-    # (~0.017 m); its heading error is where the margin is wide.
-    assert ours.trans_mean < 0.05 and ours.trans_mean < odometry.trans_mean
-    assert ours.rot_mean_deg < 0.25 * odometry.rot_mean_deg
+    # Odometry alone: ~0.33 m and ~5.6 deg here; zenloc must be far better on both.
+    assert ours.trans_mean < 0.03 and ours.trans_mean < 0.2 * odometry.trans_mean
+    assert ours.rot_mean_deg < 0.5 and ours.rot_mean_deg < 0.2 * odometry.rot_mean_deg
     assert np.percentile(ours.trans, 95) < 0.05
 
     # pose queries answered from the snapshot while the robot was busy
