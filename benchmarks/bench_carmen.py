@@ -28,11 +28,11 @@ CARTOGRAPHER = {
 TARGETS = {"intel": (0.030, 0.8), "fr079": (0.050, 0.7)}
 
 
-def run(log: str) -> dict:
+def run(log: str, *extra: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "result.json"
         cmd = [str(ZENLOC), "run", str(DATA / f"{log}.clf.bz2"), "--relations", str(DATA / f"{log}.relations"),
-               "--probe-latency", "--json", str(out), "--no-progress"]
+               "--probe-latency", "--json", str(out), "--no-progress", *extra]
         print("$", " ".join(cmd), file=sys.stderr, flush=True)
         subprocess.run(cmd, check=True)
         return json.loads(out.read_text())
@@ -42,6 +42,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("logs", nargs="*", default=["intel", "fr079"])
     ap.add_argument("--markdown", action="store_true", help="print the README table")
+    ap.add_argument("--realtime-seconds", type=float, default=120.0,
+                    help="also measure pose-query latency during a real-time replay of the first N s (0: skip)")
     args = ap.parse_args()
     rows = []
     for log in args.logs:
@@ -54,15 +56,16 @@ def main() -> None:
             f"{z['trans_mean']:.4f} ± {z['trans_std']:.4f}",
             f"{z['rot_mean_deg']:.3f} ± {z['rot_std_deg']:.3f}",
             f"{r['wall_s']:.0f} s / {r['duration_s']:,.0f} s ({r['duration_s'] / r['wall_s']:.1f}x)",
-            f"{r['peak_rss_mb']:.0f} MB",
-            (f"{r['pose_latency_ms']['p50']:.2f} / {r['pose_latency_ms']['p99']:.2f} ms"
-             if r.get("pose_latency_ms") else "n/a"),
+            f"{r['peak_rss_mb']:.0f} MB ({r.get('peak_rss_main_mb', 0):.0f} + {r.get('peak_rss_pipeline_mb', 0):.0f})",
+            (f"{r['pose_latency_ms']['p50']:.2f} / {r['pose_latency_ms']['p99']:.2f} ms "
+             f"({r['pose_latency_ms']['count']} queries)"
+             if (r.get("pose_latency_ms") or {}).get("p50") is not None else "n/a"),
             f"{r['scans_acked']}/{r['scans_total']}",
             *CARTOGRAPHER[log],
             f"{r['odometry']['trans_mean']:.2f} m, {r['odometry']['rot_mean_deg']:.1f} deg",
             "yes" if met else "NO",
         ))
-    head = ("log", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS", "pose query p50/p99",
+    head = ("log", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS (service+replay, pipeline)", "pose query p50/p99",
             "scans acked", "Cartographer trans (m)", "Cartographer rot (deg)", "Cartographer wall / data",
             "odometry alone", "accuracy target met")
     if args.markdown:
@@ -75,6 +78,15 @@ def main() -> None:
             print()
             for h, v in zip(head, row):
                 print(f"  {h:26s} {v}")
+    if args.realtime_seconds > 0:
+        # The full runs replay as fast as the service keeps up (the stress case); a robot
+        # really publishes at the log's pace, which this measures.
+        for log in args.logs:
+            r = run(log, "--realtime", "--seconds", str(args.realtime_seconds))
+            lat = r.get("pose_latency_ms") or {}
+            if lat.get("p50") is not None:
+                print(f"\n{log}, real-time replay of the first {args.realtime_seconds:.0f} s: pose query "
+                      f"p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms ({lat['count']} queries)")
 
 
 if __name__ == "__main__":

@@ -55,6 +55,10 @@ _ROBOT_LEAF_KINDS = frozenset(KINDS) - {"scan"}
 
 ODOM_ALL = f"{PREFIX}/*/odom"
 SCAN_ALL = f"{PREFIX}/*/scan/*"
+# Everything under any robot: the service subscribes once and sorts by key, so a robot's
+# odometry and scans reach its pipeline in the order they were sent (two subscribers run
+# on two threads and can interleave them).
+INPUT_ALL = f"{PREFIX}/*/**"
 POSE_QUERY_ALL = f"{PREFIX}/*/pose"
 TRAJECTORY_QUERY_ALL = f"{PREFIX}/*/trajectory"
 ROBOT_STATUS_ALL = f"{PREFIX}/*/status"

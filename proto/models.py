@@ -70,6 +70,8 @@ KNOWN_ERROR_CODES: tuple[str, ...] = (
     "unknown_robot",
     "backpressure",
     "oversized",
+    "not_ready",
+    "unavailable",
     "internal",
 )
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -147,7 +148,8 @@ def _robot_chunk(key: str) -> Optional[str]:
 
 
 #: what the input subscriber listens to; _input_kind sorts it out
-INPUT_ALL = f"{keys.PREFIX}/*/**"
+INPUT_ALL = keys.INPUT_ALL
+WORKER_NICE = 10
 _OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory"))
 
 
@@ -257,6 +259,12 @@ def _worker_entry() -> None:
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops us
+    # Scan matching is throughput work; answering queries is latency work. A lower
+    # priority lets the kernel run the service's query threads the moment they wake.
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:
+        pass
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s zenloc worker: %(message)s")
     conn = Connection(int(sys.argv[1]))
     try:
