@@ -34,7 +34,7 @@ def run(log: str, *extra: str) -> dict:
         cmd = [str(ZENLOC), "run", str(DATA / f"{log}.clf.bz2"), "--relations", str(DATA / f"{log}.relations"),
                "--probe-latency", "--json", str(out), "--no-progress", *extra]
         print("$", " ".join(cmd), file=sys.stderr, flush=True)
-        subprocess.run(cmd, check=True)
+        subprocess.run(cmd, check=True, stdout=sys.stderr)  # its own report goes beside the log
         return json.loads(out.read_text())
 
 
