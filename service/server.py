@@ -25,8 +25,6 @@ from __future__ import annotations
 import functools
 import logging
 import math
-import os
-import sys
 import threading
 import time
 from collections import Counter, deque
@@ -36,7 +34,6 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.scan2d import ranges_to_points
 from proto import keys, wire
 from proto.errors import InvalidKey, MessageTooLarge, ProtoError, ValidationFailed
 from proto.models import (
@@ -56,6 +53,7 @@ from .errors import Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBa
 from .odom_buffer import PoseHistory
 from .pipeline import PipelineConfig, RobotPipeline
 from .session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
+from .workers import LocalBackend, ProcessBackend, WorkerFailed, default_pipeline
 
 __all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
 
@@ -149,7 +147,6 @@ def _robot_chunk(key: str) -> Optional[str]:
 
 #: what the input subscriber listens to; _input_kind sorts it out
 INPUT_ALL = keys.INPUT_ALL
-WORKER_NICE = 10
 _OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory"))
 
 
@@ -172,219 +169,6 @@ _KIND_FIELD = {"odom": "odom", "scan": "scans"}
 
 # --------------------------------------------------------------------------- pipeline backends
 #
-# A robot's pipeline runs either in a thread of this process ("thread") or in a
-# child process of its own ("process", the default). Python's GIL makes the
-# choice matter: the matcher releases and re-takes the GIL many times per scan,
-# and a zenoh callback waiting for it can be starved for the whole scan (~5 ms),
-# so the pose queryable only keeps a ~1 ms p99 when the heavy work runs in
-# another process. It also lets robots use separate cores. The robot's queue,
-# counters, snapshot and publishing stay in this process either way.
-
-
-def _default_pipeline(config: PipelineConfig, name: str) -> RobotPipeline:
-    return RobotPipeline(name, config)
-
-
-class _LocalBackend:
-    """The pipeline operations a robot's worker needs, with plain-data results."""
-
-    def __init__(self, pipeline: RobotPipeline):
-        self.pipeline = pipeline
-
-    def odometry(self, stamp: float, x: float, y: float, theta: float):
-        pipe = self.pipeline
-        pose, cov = pipe.add_odometry(stamp, (x, y, theta))
-        return np.asarray(pose, float), np.asarray(cov, float), bool(pipe.fuser.initialized)
-
-    def scan(self, stamp: float, ranges: np.ndarray, angle_min: float, angle_increment: float,
-             range_min: float, range_max: float, mount, odom):
-        pipe = self.pipeline
-        points = ranges_to_points(ranges, angle_min, angle_increment, range_min, range_max, mount=mount,
-                                  max_usable_range=pipe.config.laser.max_range)
-        out = pipe.add_scan(stamp, points, None if odom is None else np.asarray(odom, float))
-        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
-                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected}
-
-    def trajectory(self):
-        stamps, poses = self.pipeline.trajectory()
-        return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
-
-    def close(self, timeout: float = 0.0) -> None:
-        pass
-
-
-class WorkerFailed(ZenlocError):
-    """The pipeline raised something that is not a ZenlocError (a bug), or its process died."""
-
-    code = "internal"
-
-
-_ERROR_TYPES = {cls.__name__: cls for cls in (BadInput, TimeBackwards, UnknownRobot, Backpressure, NotReady,
-                                              ServiceUnavailable, ZenlocError)}
-
-
-def _worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> None:
-    """Serve (op, args) requests on ``conn`` with a _LocalBackend until "close" or EOF."""
-    try:
-        backend = _LocalBackend(factory(name))
-    except Exception as exc:
-        logging.getLogger("zenloc.worker").exception("robot %s: cannot create its pipeline", name)
-        conn.send(("err", ("WorkerFailed", "internal", f"cannot create pipeline: {type(exc).__name__}: {exc}")))
-        return
-    conn.send(("ok", None))
-    while True:
-        try:
-            op, args = conn.recv()
-        except (EOFError, OSError):
-            return
-        if op == "close":
-            return
-        try:
-            reply = ("ok", getattr(backend, op)(*args))
-        except ZenlocError as exc:
-            reply = ("err", (type(exc).__name__, exc.code, str(exc)))
-        except Exception as exc:
-            logging.getLogger("zenloc.worker").exception("robot %s: %s failed", name, op)
-            reply = ("err", ("WorkerFailed", "internal", f"{type(exc).__name__}: {exc}"))
-        try:
-            conn.send(reply)
-        except (EOFError, OSError):
-            return
-
-
-def _worker_entry() -> None:
-    """Child process entry: ``python -c "import service.server as s; s._worker_entry()" FD``."""
-    import signal
-    from multiprocessing.connection import Connection
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops us
-    # Scan matching is throughput work; answering queries is latency work. A lower
-    # priority lets the kernel run the service's query threads the moment they wake.
-    try:
-        os.nice(WORKER_NICE)
-    except OSError:
-        pass
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s zenloc worker: %(message)s")
-    conn = Connection(int(sys.argv[1]))
-    try:
-        name, factory = conn.recv()
-    except (EOFError, OSError):
-        return
-    _worker_main(conn, name, factory)
-
-
-class _ProcessBackend:
-    """_LocalBackend's operations, run by a child Python process over a socket pair.
-
-    A plain subprocess (not multiprocessing's spawn/forkserver): nothing of the
-    parent's __main__ is re-run, and nothing is forked from a process that runs
-    zenoh's threads. The child needs ~1.5 s to import the pipeline; messages
-    queue meanwhile.
-    """
-
-    def __init__(self):
-        """Start the interpreter now (it imports the pipeline meanwhile); assign() gives it a robot."""
-        import os
-        import socket
-        import subprocess
-        from multiprocessing.connection import Connection
-
-        self.name = "(spare)"
-        parent_sock, child_sock = socket.socketpair()
-        fd = child_sock.fileno()
-        paths = [os.getcwd() if p == "" else p for p in sys.path]
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in paths if os.path.isdir(p)))
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-c", "import service.server as s; s._worker_entry()", str(fd)],
-                pass_fds=(fd,), env=env, stdin=subprocess.DEVNULL)
-        finally:
-            child_sock.close()
-        self.conn = Connection(parent_sock.detach())
-        self.assigned = False
-        self.ready = False
-        self.dead = False
-
-    def assign(self, name: str, factory: Callable[[str], RobotPipeline]) -> "_ProcessBackend":
-        self.name = name
-        self.assigned = True
-        try:
-            self.conn.send((name, factory))
-        except OSError:
-            self.dead = True
-        return self
-
-    def alive(self) -> bool:
-        return not self.dead and self.proc.poll() is None
-
-    def _recv(self):
-        try:
-            return self.conn.recv()
-        except (EOFError, OSError):
-            self.dead = True
-            try:
-                self.proc.wait(1.0)
-            except Exception:
-                pass
-            raise WorkerFailed(f"robot {self.name!r}: its pipeline process died "
-                               f"(exit code {self.proc.returncode})") from None
-
-    @staticmethod
-    def _result(status: str, value):
-        if status == "ok":
-            return value
-        cls_name, code, message = value
-        exc = _ERROR_TYPES.get(cls_name, WorkerFailed)(message)
-        exc.code = code
-        raise exc
-
-    def _call(self, op: str, *args):
-        if self.dead:
-            raise WorkerFailed(f"robot {self.name!r}: its pipeline process is gone "
-                               f"(exit code {self.proc.returncode})")
-        if not self.ready:
-            status, value = self._recv()
-            if status != "ok":
-                self.dead = True
-            self._result(status, value)
-            self.ready = True
-        try:
-            self.conn.send((op, args))
-        except OSError:
-            self.dead = True
-            raise WorkerFailed(f"robot {self.name!r}: its pipeline process is gone") from None
-        return self._result(*self._recv())
-
-    def odometry(self, *args):
-        return self._call("odometry", *args)
-
-    def scan(self, *args):
-        return self._call("scan", *args)
-
-    def trajectory(self):
-        return self._call("trajectory")
-
-    def close(self, timeout: float = 5.0) -> None:
-        import subprocess
-
-        try:
-            if self.assigned:
-                self.conn.send(("close", ()))
-            else:
-                self.conn.close()  # a spare waits for its robot: EOF ends it
-        except OSError:
-            pass
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            log.warning("robot %s: pipeline process did not exit; killing it", self.name)
-            self.proc.kill()
-            self.proc.wait(2.0)
-        if not self.conn.closed:
-            self.conn.close()
-
-
 # --------------------------------------------------------------------------- one robot
 
 
@@ -636,7 +420,7 @@ class ZenlocService:
             raise ValueError(f"workers must be 'process' or 'thread', not {workers!r}")
         self.workers = workers
         self.prewarm = prewarm
-        self._spare: Optional[_ProcessBackend] = None
+        self._spare: Optional[ProcessBackend] = None
         self.settings = settings if settings is not None else ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
         self.pipeline_config = pipeline_config or PipelineConfig()
         self.max_queue = max_queue
@@ -644,7 +428,7 @@ class ZenlocService:
         self.max_input_bytes = max_input_bytes
         self.drain_on_stop = drain_on_stop
         self.stop_timeout = stop_timeout
-        self._pipeline_factory = pipeline_factory or functools.partial(_default_pipeline, self.pipeline_config)
+        self._pipeline_factory = pipeline_factory or functools.partial(default_pipeline, self.pipeline_config)
         self._session = session
         self._owns_session = session is None
         self._lock = threading.Lock()
@@ -682,7 +466,7 @@ class ZenlocService:
                 where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
                 raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
         if self.workers == "process" and self.prewarm:
-            self._spare = _ProcessBackend()
+            self._spare = ProcessBackend()
         self._started_at = time.monotonic()
         self._running = True
         s = self._session
@@ -825,14 +609,14 @@ class ZenlocService:
     def _backend(self, name: str):
         """A backend for a new robot (called with self._lock held)."""
         if self.workers == "thread":
-            return _LocalBackend(self._pipeline_factory(name))
+            return LocalBackend(self._pipeline_factory(name))
         backend, self._spare = self._spare, None
         if backend is None or not backend.alive():
             if backend is not None:
                 backend.close(0.5)
-            backend = _ProcessBackend()
+            backend = ProcessBackend()
         if self.prewarm and len(self._robots) + 1 < self.max_robots:
-            self._spare = _ProcessBackend()  # Popen returns at once; the child imports meanwhile
+            self._spare = ProcessBackend()  # Popen returns at once; the child imports meanwhile
         return backend.assign(name, self._pipeline_factory)
 
     # -- input ---------------------------------------------------------------------------------
