@@ -51,11 +51,11 @@ print(f"{args.log}: {len(st)} scans, {len(pipe.graph)} keyframes, loops {pipe.lo
 print(f"  wall {dt:.1f} s for {log.duration:.0f} s of data ({log.duration / dt:.1f}x real time), "
       f"{1e3 * dt / len(st):.2f} ms/scan, peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 print(f"  relations: {e.row()}")
-if "--worst" in sys.argv or True:
-    worst = np.argsort(e.trans)[::-1][:8]
-    t0 = log.records[0].stamp
-    for w in worst:
-        print(f"    worst: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
-    short = np.flatnonzero(np.abs(rel[:, 1] - rel[:, 0]) < 5.0)
-    for w in short[np.argsort(e.trans[short])[::-1][:5]]:
-        print(f"    worst short: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
+# The worst relations say where to look.
+worst = np.argsort(e.trans)[::-1][:8]
+t0 = log.records[0].stamp
+for w in worst:
+    print(f"    worst: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
+short = np.flatnonzero(np.abs(rel[:, 1] - rel[:, 0]) < 5.0)
+for w in short[np.argsort(e.trans[short])[::-1][:5]]:
+    print(f"    worst short: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")

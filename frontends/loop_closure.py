@@ -51,20 +51,14 @@ class LoopVerifier:
         self.correlative = CorrelativeMatcher(self.config.correlative)
 
     def verify(self, key_j: int, submap: list[tuple[np.ndarray, ScanPoints]], key_k: int,
-               scan_k: ScanPoints, guess, search: bool = True, guess_covariance=None) -> LoopVerdict:
-        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j.
-
-        guess_covariance (world-additive, in j's frame): how far the graph may have
-        drifted. It is the matcher's prior, so that where the submap is degenerate
-        (a corridor's length) the match stays at the graph's guess instead of
-        sliding to an arbitrary local minimum a metre away.
-        """
+               scan_k: ScanPoints, guess, search: bool = True) -> LoopVerdict:
+        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j."""
         cfg = self.config
         reference = build_reference(submap)
         guess = np.asarray(guess, float)
         # ICP straight from the graph's guess is enough when drift is small; the
         # correlative search (100x the cost) runs only when that fails.
-        match = self.icp.match(reference, scan_k.points, guess, prior_covariance=guess_covariance)
+        match = self.icp.match(reference, scan_k.points, guess)
         problem = self._problem(match)
         score = float("nan")
         used_search = False
@@ -73,7 +67,7 @@ class LoopVerifier:
             score = found.score
             if score < cfg.min_score:
                 return LoopVerdict(False, f"correlative score {score:.2f} < {cfg.min_score}", None, None, score)
-            match = self.icp.match(reference, scan_k.points, found.pose, prior_covariance=guess_covariance)
+            match = self.icp.match(reference, scan_k.points, found.pose)
             problem = self._problem(match)
             used_search = True
         if problem is not None:

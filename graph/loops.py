@@ -16,11 +16,6 @@ class LoopSearchConfig(BaseModel):
     max_radius: float = Field(8.0, gt=0)
     max_candidates: int = Field(2, ge=1)
     spacing: int = Field(10, ge=1, description="candidates at least this many keyframes apart")
-    # The verifier's prior: drift of the estimate between two visits (sigma, m and rad).
-    drift_sigma_base: float = Field(0.1, gt=0)
-    drift_sigma_per_m: float = Field(0.01, ge=0)
-    drift_sigma_theta_base: float = Field(0.03, gt=0)
-    drift_sigma_theta_per_m: float = Field(0.001, ge=0)
 
 
 def loop_candidates(poses: np.ndarray, path_length: np.ndarray, current: int,

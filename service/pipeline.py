@@ -45,7 +45,6 @@ class PipelineConfig(BaseModel):
     loop_submap_half: int = Field(4, ge=0, description="keyframes each side of a loop candidate in its submap")
     loop_every: int = Field(1, ge=1, description="search loops at every n-th keyframe")
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
-    loop_prior: bool = Field(False, description="hold loop matches near the graph's guess (drift prior)")
 
 
 @dataclass(frozen=True)
@@ -184,10 +183,7 @@ class RobotPipeline:
             neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, max(hi, j + 1))]
             submap = relative_submap(poses[j], neighbours)
             guess = between(poses[j], poses[row])
-            travelled = self._path_length[row] - self._path_length[j]
-            prior = self._drift_covariance(travelled) if self.config.loop_prior else None
-            verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess,
-                                           guess_covariance=prior)
+            verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess)
             if verdict.accepted:
                 factors.extend(self.consistency.offer(verdict.factor, poses, row))
             else:
@@ -201,13 +197,6 @@ class RobotPipeline:
         self.loops_accepted += len(factors)
         self.loops_rejected += rejected
         return len(factors), rejected
-
-    def _drift_covariance(self, travelled: float) -> np.ndarray:
-        """How far the graph may be off after travelling this far without a loop."""
-        c = self.config.loop_search
-        sxy = min(c.drift_sigma_base + c.drift_sigma_per_m * travelled, c.max_radius)
-        sth = min(c.drift_sigma_theta_base + c.drift_sigma_theta_per_m * travelled, np.pi / 4)
-        return np.diag([sxy * sxy, sxy * sxy, sth * sth])
 
     # -- queries ----------------------------------------------------------------------------
     def latest_pose(self) -> tuple[float, np.ndarray, np.ndarray]:

@@ -67,3 +67,16 @@ def test_too_few_points_is_not_converged():
     res = PointToLineICP().match(ref, np.array([[100.0, 100.0]] * 5), np.zeros(3))
     assert not res.converged
     assert res.inliers < 20
+
+
+def test_a_prior_holds_the_degenerate_direction_only():
+    walls = corridor(200, 3.0)
+    ref = reference_of(scan_at(walls, (0, 1.5, 0.0), seed=5))
+    cur = scan_at(walls, (0.3, 1.52, 0.0), seed=6)
+    guess = np.array([0.3, 0.1, 0.0])          # right along the corridor, 8 cm off across it
+    prior = np.diag([0.05**2, 0.05**2, np.radians(2) ** 2])
+    res = PointToLineICP().match(ref, cur, guess, prior_covariance=prior)
+    assert abs(res.pose[0] - 0.3) < 0.02       # held where the scan says nothing
+    assert abs(res.pose[1] - 0.02) < 0.01      # the scan wins across the corridor
+    # The covariance is the scan's own: still large along the corridor.
+    assert np.sqrt(res.covariance[0, 0]) > 5 * np.sqrt(res.covariance[1, 1])
