@@ -42,7 +42,9 @@ class PipelineConfig(BaseModel):
     # rotation) then bends the graph: on Intel's first 400 s the relation error was
     # 0.143 m with both, 0.014 m without. Unmatched scans still get odometry factors.
     odometry_factors: bool = False
-    loop_submap_half: int = Field(4, ge=0, description="keyframes each side of a loop candidate in its submap")
+    # A wider submap gives the correlative search more to hold on to (full Intel:
+    # 0.0188 ± 0.0438 m with 4 each side, 0.0145 ± 0.0123 m with 8; FR079 unchanged).
+    loop_submap_half: int = Field(8, ge=0, description="keyframes each side of a loop candidate in its submap")
     loop_every: int = Field(1, ge=1, description="search loops at every n-th keyframe")
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
 
