@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .se2 import wrap
+from .se2 import tangent_to_world, wrap
 
 
 class ICPConfig(BaseModel):
@@ -146,8 +146,7 @@ class PointToLineICP:
         except np.linalg.LinAlgError:
             cov_world = np.diag([1e2, 1e2, 1e1])
         # World-additive (x, y, theta) -> local tangent: rotate the xy block by R^T.
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        B = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        B = tangent_to_world(pose[2]).T
         cov = B @ cov_world @ B.T + np.diag(cfg.covariance_floor)
         cov = 0.5 * (cov + cov.T)
         rmse = float(np.sqrt((r * r).mean()))

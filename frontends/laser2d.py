@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from .factors import RelativePoseFactor
 from .icp2d import ICPConfig, MatchResult, PointToLineICP, Reference
 from .scan2d import ScanPoints, make_scan_points
-from .se2 import between, compose, rotate_vectors, transform_points
+from .se2 import between, compose, rotate_vectors, tangent_to_world, transform_points
 
 
 class Laser2DConfig(BaseModel):
@@ -112,8 +112,7 @@ class Laser2DFrontend:
             prior = None
             if cfg.odometry_prior_sigma is not None:
                 # Odometry since the last scan as a soft prior (world-additive covariance).
-                c, s = np.cos(guess[2]), np.sin(guess[2])
-                B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+                B = tangent_to_world(guess[2])
                 prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
             match = self.matcher.match(self._reference, points, guess, prior_covariance=prior)
             if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):

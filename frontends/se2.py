@@ -47,6 +47,13 @@ def rotate_vectors(theta: float, vectors: np.ndarray) -> np.ndarray:
     return vectors @ np.array([[c, -s], [s, c]]).T
 
 
+def tangent_to_world(theta: float) -> np.ndarray:
+    """Maps a covariance in a pose's local tangent (gtsam Pose2 convention) to
+    world-additive (x, y, theta) at heading theta: C_world = B C B^T (B.T goes back)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def adjoint(pose) -> np.ndarray:
     """Maps a tangent-space covariance at pose's child frame to its parent (x, y, theta)."""
     c, s = np.cos(pose[2]), np.sin(pose[2])

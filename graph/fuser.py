@@ -14,7 +14,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.se2 import between, compose, wrap
+from frontends.se2 import between, compose, tangent_to_world, wrap
 
 
 class FuserConfig(BaseModel):
@@ -56,7 +56,7 @@ class PoseFuser:
             F = np.array([[1, 0, -s * delta[0] - c * delta[1]],
                           [0, 1, c * delta[0] - s * delta[1]],
                           [0, 0, 1]])
-            G = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+            G = tangent_to_world(th)
             cfg = self.config
             d, a = float(np.hypot(delta[0], delta[1])), abs(float(delta[2]))
             st = cfg.trans_noise_per_m * d

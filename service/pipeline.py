@@ -19,7 +19,7 @@ from frontends.factors import RelativePoseFactor
 from frontends.laser2d import FrontendResult, Laser2DConfig, Laser2DFrontend, odometry_covariance
 from frontends.loop_closure import LoopConfig, LoopVerifier, relative_submap
 from frontends.scan2d import ScanPoints
-from frontends.se2 import adjoint, between, compose
+from frontends.se2 import adjoint, between, compose, tangent_to_world
 from graph.fuser import FuserConfig, PoseFuser
 from graph.loops import ConsistencyConfig, LoopConsistency, LoopSearchConfig, loop_candidates
 from graph.pose_graph import GraphConfig, PoseGraph2D
@@ -130,8 +130,7 @@ class RobotPipeline:
         # The graph pose's uncertainty in the map frame: the anchor's marginal carried
         # to the scan, plus the scan's own match uncertainty.
         Ainv = np.linalg.inv(adjoint(result.relative))
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        B = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])   # local tangent -> world-additive
+        B = tangent_to_world(pose[2])
         world_cov = B @ (Ainv @ self._anchor_cov @ Ainv.T + result.covariance) @ B.T
         # The fuser gets only the local part: successive graph poses share the anchor's
         # (global) error, so feeding the marginal each scan would count it many times
