@@ -14,7 +14,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .se2 import tangent_to_world, wrap
+from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from .scan2d import ScanPoints, make_scan_points
+from .se2 import rotate_vectors, transform_points, wrap
 
 
 class ICPConfig(BaseModel):
@@ -54,27 +56,19 @@ class Reference:
         return len(self.points)
 
 
-@dataclass(frozen=True)
-class MatchResult:
-    pose: np.ndarray          # (x, y, theta) of the scan in the reference frame
-    covariance: np.ndarray    # 3x3 in the scan's local tangent (gtsam Pose2 convention)
-    inliers: int
-    points: int
-    rmse: float
-    iterations: int
-    converged: bool
-    matcher: str = "icp"
-
-    @property
-    def inlier_ratio(self) -> float:
-        return self.inliers / max(self.points, 1)
-
-
 class PointToLineICP:
     name = "icp"
 
-    def __init__(self, config: ICPConfig | None = None):
+    def __init__(self, config: ICPConfig | None = None, normal_neighbours: int = 7, normal_radius: float = 0.5):
         self.config = config or ICPConfig()
+        self.normal_neighbours = normal_neighbours
+        self.normal_radius = normal_radius
+
+    def describe(self, points: np.ndarray) -> ScanPoints:
+        return make_scan_points(points, self.normal_neighbours, self.normal_radius)
+
+    def build_reference(self, placed) -> Reference:
+        return build_reference(placed)
 
     def match(self, reference: Reference, points: np.ndarray, guess, point_weights=None,
               prior_covariance=None) -> MatchResult:
@@ -137,20 +131,14 @@ class PointToLineICP:
         J, r, w, _ = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
         m = len(r)
         if m < cfg.min_inliers:
-            return MatchResult(pose, np.diag([1e2, 1e2, 1e1]), m, n, float("inf"), it, False)
+            return failed_match(pose, n, self.name, m, it)
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
-        sigma2 = max(sigma2, 1e-6)  # never trust a match beyond a millimetre
-        try:
-            cov_world = sigma2 * np.linalg.inv(H) * max(1.0, w.sum() / cfg.effective_points)
-        except np.linalg.LinAlgError:
-            cov_world = np.diag([1e2, 1e2, 1e1])
-        # World-additive (x, y, theta) -> local tangent: rotate the xy block by R^T.
-        B = tangent_to_world(pose[2]).T
-        cov = B @ cov_world @ B.T + np.diag(cfg.covariance_floor)
-        cov = 0.5 * (cov + cov.T)
+        # sigma2 floored at a millimetre: never trust a match beyond that.
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.effective_points),
+                                 pose[2], cfg.covariance_floor)
         rmse = float(np.sqrt((r * r).mean()))
-        return MatchResult(pose, cov, m, n, rmse, it, converged)
+        return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
     def _linearize(self, ref: Reference, points, pose, gate, pw):
         c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -168,3 +156,11 @@ class PointToLineICP:
         huber = np.where(a <= self.config.huber, 1.0, self.config.huber / np.maximum(a, 1e-12))
         w = huber * ref.weights[idx] * pw[ok]
         return J, r, w, ok
+
+
+def build_reference(placed) -> Reference:
+    """Merge (pose, ScanPoints) pairs placed in one frame into one matching reference."""
+    pts = np.concatenate([transform_points(p, s.points) for p, s in placed])
+    nrm = np.concatenate([rotate_vectors(p[2], s.normals) for p, s in placed])
+    w = np.concatenate([s.weights for _, s in placed])
+    return Reference.build(pts, nrm, w)

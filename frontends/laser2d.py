@@ -16,9 +16,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .factors import RelativePoseFactor
-from .icp2d import ICPConfig, MatchResult, PointToLineICP, Reference
+from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
+from .matching import MatchResult
 from .scan2d import ScanPoints, make_scan_points
-from .se2 import between, compose, rotate_vectors, tangent_to_world, transform_points
+from .se2 import between, compose, tangent_to_world
 
 
 class Laser2DConfig(BaseModel):
@@ -47,7 +48,8 @@ class Keyframe:
     key: int
     stamp: float
     local_pose: np.ndarray
-    scan: ScanPoints
+    scan: ScanPoints         # points with normals: what loop closure matches
+    features: object         # what the local matcher made of it (matcher.describe)
 
 
 @dataclass(frozen=True)
@@ -71,18 +73,18 @@ def odometry_covariance(delta, sigma_per_m: float, sigma_per_rad: float) -> np.n
     return np.diag([st * st, st * st, sr * sr])
 
 
-def make_matcher(name: str, icp: ICPConfig):
+def make_matcher(name: str, config: "Laser2DConfig"):
     if name == "icp":
-        return PointToLineICP(icp)
+        return PointToLineICP(config.icp, config.normal_neighbours, config.normal_radius)
     raise ValueError(f"unknown 2D matcher {name!r}; available: icp")
 
 
 class Laser2DFrontend:
     def __init__(self, config: Laser2DConfig | None = None):
         self.config = config or Laser2DConfig()
-        self.matcher = make_matcher(self.config.matcher, self.config.icp)
+        self.matcher = make_matcher(self.config.matcher, self.config)
         self.keyframes: deque[Keyframe] = deque(maxlen=self.config.local_map_keyframes)
-        self._reference: Reference | None = None
+        self._reference = None
         self._next_key = 0
         self._last_local: np.ndarray | None = None
         self._last_odom: np.ndarray | None = None
@@ -149,17 +151,10 @@ class Laser2DFrontend:
     def _add_keyframe(self, stamp: float, local_pose, points) -> Keyframe:
         cfg = self.config
         scan = make_scan_points(points, cfg.normal_neighbours, cfg.normal_radius)
-        kf = Keyframe(self._next_key, stamp, np.asarray(local_pose, float), scan)
+        features = scan if isinstance(self.matcher, PointToLineICP) else self.matcher.describe(points)
+        kf = Keyframe(self._next_key, stamp, np.asarray(local_pose, float), scan, features)
         self._next_key += 1
         self.keyframes.append(kf)
-        self._reference = build_reference(
-            [(k.local_pose, k.scan) for k in self.keyframes])
+        self._reference = self.matcher.build_reference(
+            [(k.local_pose, k.features) for k in self.keyframes])
         return kf
-
-
-def build_reference(posed_scans) -> Reference:
-    """Merge scans placed at poses into one matching reference."""
-    pts = np.concatenate([transform_points(p, s.points) for p, s in posed_scans])
-    nrm = np.concatenate([rotate_vectors(p[2], s.normals) for p, s in posed_scans])
-    w = np.concatenate([s.weights for _, s in posed_scans])
-    return Reference.build(pts, nrm, w)
