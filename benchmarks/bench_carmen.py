@@ -1,6 +1,6 @@
 """End-to-end benchmark: the full Intel and FR079 logs through `zenloc run` (zenoh on loopback).
 
-    .venv/bin/python benchmarks/bench_carmen.py [intel fr079] [--markdown]
+    .venv/bin/python benchmarks/bench_carmen.py [intel fr079] [--matchers icp cox ...] [--markdown]
 
 Each log runs in its own `zenloc run` process (so peak RSS is that run's), with the
 pose-query prober on. Prints relation error, wall clock vs data duration, peak RSS
@@ -42,17 +42,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("logs", nargs="*", default=["intel", "fr079"])
     ap.add_argument("--markdown", action="store_true", help="print the README table")
+    ap.add_argument("--matchers", nargs="*", default=[None],
+                    help="run each log once per 2D matcher (default: the service's default matcher)")
     ap.add_argument("--realtime-seconds", type=float, default=120.0,
                     help="also measure pose-query latency during a real-time replay of the first N s (0: skip)")
     args = ap.parse_args()
     rows = []
-    for log in args.logs:
-        r = run(log)
+    for log, matcher in [(lg, m) for m in args.matchers for lg in args.logs]:
+        r = run(log, *(["--matcher", matcher] if matcher else []))
         z = r["zenloc"]
         ok_t, ok_r = TARGETS[log]
         met = z["trans_mean"] <= ok_t and z["rot_mean_deg"] <= ok_r
         rows.append((
-            log,
+            log, r.get("matcher", "?"),
             f"{z['trans_mean']:.4f} ± {z['trans_std']:.4f}",
             f"{z['rot_mean_deg']:.3f} ± {z['rot_std_deg']:.3f}",
             f"{r['wall_s']:.0f} s / {r['duration_s']:,.0f} s ({r['duration_s'] / r['wall_s']:.1f}x)",
@@ -65,7 +67,7 @@ def main() -> None:
             f"{r['odometry']['trans_mean']:.2f} m, {r['odometry']['rot_mean_deg']:.1f} deg",
             "yes" if met else "NO",
         ))
-    head = ("log", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS (service+replay, pipeline)", "pose query p50/p99",
+    head = ("log", "matcher", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS (service+replay, pipeline)", "pose query p50/p99",
             "scans acked", "Cartographer trans (m)", "Cartographer rot (deg)", "Cartographer wall / data",
             "odometry alone", "accuracy target met")
     if args.markdown:
@@ -78,7 +80,7 @@ def main() -> None:
             print()
             for h, v in zip(head, row):
                 print(f"  {h:26s} {v}")
-    if args.realtime_seconds > 0:
+    if args.realtime_seconds > 0 and args.matchers == [None]:
         # The full runs replay as fast as the service keeps up (the stress case); a robot
         # really publishes at the log's pace, which this measures.
         for log in args.logs:

@@ -13,7 +13,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .factors import RelativePoseFactor
 from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
@@ -22,9 +22,13 @@ from .scan2d import ScanPoints, make_scan_points
 from .se2 import between, compose, tangent_to_world
 
 
+# The 2D matchers the frontend can use (make_matcher builds them).
+MATCHERS = ("icp",)
+
+
 class Laser2DConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    matcher: str = Field("icp", description="scan matcher for local matching")
+    matcher: str = Field("icp", description="scan matcher for local matching: " + ", ".join(MATCHERS))
     keyframe_distance: float = Field(0.25, gt=0, description="m moved before a new keyframe")
     keyframe_angle: float = Field(0.17, gt=0, description="rad turned before a new keyframe")
     local_map_keyframes: int = Field(15, ge=1)
@@ -41,6 +45,13 @@ class Laser2DConfig(BaseModel):
     # (FR079's short relations: 0.058 m with a (0.2, 0.2) prior, 0.022 m without).
     odometry_prior_sigma: tuple[float, float] | None = None
     icp: ICPConfig = ICPConfig()
+
+    @field_validator("matcher")
+    @classmethod
+    def _known_matcher(cls, v: str) -> str:
+        if v not in MATCHERS:
+            raise ValueError(f"unknown 2D matcher {v!r}; available: {', '.join(MATCHERS)}")
+        return v
 
 
 @dataclass
@@ -74,9 +85,10 @@ def odometry_covariance(delta, sigma_per_m: float, sigma_per_rad: float) -> np.n
 
 
 def make_matcher(name: str, config: "Laser2DConfig"):
+    """The 2D matcher ``name`` with its part of the frontend config."""
     if name == "icp":
         return PointToLineICP(config.icp, config.normal_neighbours, config.normal_radius)
-    raise ValueError(f"unknown 2D matcher {name!r}; available: icp")
+    raise ValueError(f"unknown 2D matcher {name!r}; available: {', '.join(MATCHERS)}")
 
 
 class Laser2DFrontend:

@@ -40,6 +40,11 @@ class MatchResult:
     def inlier_ratio(self) -> float:
         return self.inliers / max(self.points, 1)
 
+    def usable(self, min_inlier_ratio: float) -> bool:
+        """Whether the matcher stands by this pose: converged on enough of the scan."""
+        return (self.converged and not self.degenerate and np.isfinite(self.rmse)
+                and self.inlier_ratio >= min_inlier_ratio)
+
 
 class ScanMatcher(Protocol):
     name: str

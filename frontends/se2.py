@@ -58,3 +58,12 @@ def adjoint(pose) -> np.ndarray:
     """Maps a tangent-space covariance at pose's child frame to its parent (x, y, theta)."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
     return np.array([[c, -s, pose[1]], [s, c, -pose[0]], [0.0, 0.0, 1.0]])
+
+
+def tangent_error(estimate, truth) -> np.ndarray:
+    """estimate - truth expressed in the estimate's local tangent: the frame of a match covariance."""
+    estimate = np.asarray(estimate, float)
+    d = estimate - np.asarray(truth, float)
+    d[2] = wrap(d[2])
+    c, s = np.cos(estimate[2]), np.sin(estimate[2])
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])

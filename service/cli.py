@@ -367,6 +367,7 @@ def serve(
                                             help="UDP multicast discovery (default: off)"),
     max_queue: Optional[int] = typer.Option(None, "--max-queue", help="messages queued per robot (default: 256)"),
     status_every: Optional[float] = typer.Option(None, "--status-every", help="seconds between status lines"),
+    matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the localization service until Ctrl-C or SIGTERM."""
@@ -374,15 +375,7 @@ def serve(
         _setup_logging(log_level, rich_output=False)
         from .server import ServiceConfig, ZenlocService  # noqa: PLC0415
 
-        cfg = ServiceConfig()
-        if config is not None:
-            _need_file(config, "config file")
-            try:
-                cfg = ServiceConfig.model_validate_json(config.read_text())
-            except OSError as exc:
-                raise DataError(f"cannot read {config}: {exc}") from None
-            except ValidationError as exc:
-                raise BadInput(f"invalid config {config}: {_first_problem(exc)}") from None
+        cfg = _load_config(config, matcher)
         z = cfg.zenoh.model_dump()
         if listen:
             z["listen"] = listen
@@ -416,6 +409,32 @@ def serve(
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
+
+
+MATCHER_HELP = "2D scan matcher: icp, cox, ccf, idc or combined (overrides the config's pipeline.laser.matcher)"
+
+
+def _load_config(config: Optional[Path], matcher: Optional[str]):
+    """The service config from --config FILE.json (or the defaults), with --matcher applied."""
+    from .server import ServiceConfig  # noqa: PLC0415
+
+    cfg = ServiceConfig()
+    if config is not None:
+        _need_file(config, "config file")
+        try:
+            cfg = ServiceConfig.model_validate_json(config.read_text())
+        except OSError as exc:
+            raise DataError(f"cannot read {config}: {exc}") from None
+        except ValidationError as exc:
+            raise BadInput(f"invalid config {config}: {_first_problem(exc)}") from None
+    if matcher is not None:
+        from frontends.laser2d import MATCHERS  # noqa: PLC0415
+        if matcher not in MATCHERS:
+            raise BadInput(f"unknown matcher {matcher!r}; available: {', '.join(MATCHERS)}")
+        d = cfg.model_dump()
+        d["pipeline"]["laser"]["matcher"] = matcher
+        cfg = ServiceConfig.model_validate(d)
+    return cfg
 
 
 def _first_problem(exc: ValidationError) -> str:
@@ -475,6 +494,8 @@ def run(
     window: int = typer.Option(8, "--window", min=1, help="scans in flight before waiting for acks"),
     timeout: float = typer.Option(60.0, "--timeout", help="seconds to wait for an ack"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
+    config: Optional[Path] = typer.Option(None, "--config", help="service config JSON (its pipeline part is used)"),
+    matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     log_level: str = typer.Option("WARNING", "--log-level"),
 ) -> None:
     """Service and replay in one process, over two zenoh sessions on loopback."""
@@ -488,9 +509,10 @@ def run(
         if relations is not None:
             _need_file(relations, "relations file")
         name = robot or _default_robot(log_path)
+        cfg = _load_config(config, matcher)
         service_settings, robot_settings = loopback_pair()
         # the service first: its spare pipeline process imports while the log is read
-        with ZenlocService(service_settings) as service, open_session(robot_settings) as session:
+        with ZenlocService(service_settings, cfg.pipeline) as service, open_session(robot_settings) as session:
             data = _read_log(log_path, seconds)
             rel = _read_relations(relations) if relations is not None else None
             with _progress(len(data.scans), f"zenloc {name}", progress) as update:
@@ -498,6 +520,7 @@ def run(
                                        progress=update, probe_latency=probe_latency)
             status = service.robot_status(name)
         figures = _figures(result, log_path, seconds)
+        figures["matcher"] = cfg.pipeline.laser.matcher
         figures["keyframes"] = status.keyframes
         figures["loop_closures"] = {"accepted": status.loop_closures_accepted,
                                     "rejected": status.loop_closures_rejected}

@@ -34,3 +34,30 @@ def cast(walls: np.ndarray, pose, angles: np.ndarray, max_range: float, sigma: f
         rng = rng or np.random.default_rng(0)
         r = r + rng.normal(0.0, sigma, size=r.shape)
     return np.where(np.isfinite(r) & (r <= max_range), r, max_range + 1.0)
+
+
+# The AMOS paper's section 4.1 experiment: a 10 m x 10 m room, a 360-deg laser at
+# 0.5 deg with 25 mm range noise, the current scan displaced by (282 mm, 282 mm, 4 deg).
+AMOS_ANGLES = -np.pi + np.radians(0.5) * np.arange(720)
+AMOS_REFERENCE = np.array([2.0, 2.0, 0.0])
+AMOS_TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
+AMOS_SIGMA = 0.025
+AMOS_MAX_RANGE = 30.0
+
+
+def scan_points(walls: np.ndarray, pose, angles: np.ndarray, max_range: float, sigma: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """Beam-ordered points (N, 2) in the sensor frame of one simulated scan (no-return beams dropped)."""
+    r = cast(walls, pose, angles, max_range, sigma, rng)
+    ok = r < max_range
+    return np.column_stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])])
+
+
+def amos_pair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(reference points, current points) of one noisy scan pair of the paper's room experiment."""
+    walls = box_room(10.0, 10.0)
+    c, s = np.cos(AMOS_REFERENCE[2]), np.sin(AMOS_REFERENCE[2])
+    cur = AMOS_REFERENCE + np.array([c * AMOS_TRUTH[0] - s * AMOS_TRUTH[1],
+                                     s * AMOS_TRUTH[0] + c * AMOS_TRUTH[1], AMOS_TRUTH[2]])
+    return (scan_points(walls, AMOS_REFERENCE, AMOS_ANGLES, AMOS_MAX_RANGE, AMOS_SIGMA, rng),
+            scan_points(walls, cur, AMOS_ANGLES, AMOS_MAX_RANGE, AMOS_SIGMA, rng))
