@@ -1,0 +1,340 @@
+"""Pose graphs from g2o / TORO files: a typed, numpy-backed structure, its GTSAM factor
+graph, and the SE-Sync objective (Rosen et al., IJRR 2019) to compare with published optima.
+
+Supported lines: VERTEX_SE2 / EDGE_SE2 and VERTEX2 / EDGE2 (TORO) in 2D, VERTEX_SE3:QUAT /
+EDGE_SE3:QUAT in 3D; anything else (FIX, EQUIV, landmarks) is ignored. Information matrices
+are kept as written, in the file's tangent order (translation block first).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+# Where the upper triangle of the information matrix sits in each edge line (after the
+# measurement), as (row, col) pairs of the full matrix.
+_TRIU_G2O_SE2 = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+_TRIU_TORO = [(0, 0), (0, 1), (1, 1), (2, 2), (0, 2), (1, 2)]
+_TRIU_SE3 = [(r, c) for r in range(6) for c in range(r, 6)]
+
+
+@dataclass(frozen=True)
+class PoseGraphData:
+    """A pose graph as arrays. Row k of the vertex arrays is vertex ids[k]; edges index rows."""
+
+    dim: int                    # 2 or 3
+    ids: np.ndarray             # (N,) int64, increasing: the vertex ids (= gtsam keys)
+    rotations: np.ndarray       # (N, d, d) initial estimate (odometry chain if the file has none)
+    translations: np.ndarray    # (N, d)
+    has_initial: bool           # False when the file had no vertices (manhattan, kitti_00)
+    i: np.ndarray               # (M,) rows of the edge tails
+    j: np.ndarray               # (M,) rows of the edge heads
+    rel_rotations: np.ndarray   # (M, d, d) measured T_i^-1 T_j
+    rel_translations: np.ndarray  # (M, d)
+    information: np.ndarray     # (M, k, k), k = 3 or 6, file order (translation first)
+    name: str = ""
+
+    @property
+    def num_poses(self) -> int:
+        return len(self.ids)
+
+    @property
+    def num_edges(self) -> int:
+        return len(self.i)
+
+    @property
+    def odometry(self) -> np.ndarray:
+        """Edges between consecutive vertex ids: the odometry chain; the rest are loop closures."""
+        return np.abs(self.ids[self.j] - self.ids[self.i]) == 1
+
+    def with_poses(self, rotations: np.ndarray, translations: np.ndarray) -> PoseGraphData:
+        return replace(self, rotations=np.asarray(rotations, float), translations=np.asarray(translations, float),
+                       has_initial=True)
+
+    def subset(self, mask: np.ndarray) -> PoseGraphData:
+        """The same vertices with only the edges where mask is true."""
+        m = np.asarray(mask, bool)
+        return replace(self, i=self.i[m], j=self.j[m], rel_rotations=self.rel_rotations[m],
+                       rel_translations=self.rel_translations[m], information=self.information[m])
+
+
+# ---------------------------------------------------------------- rotations
+
+def rot2(theta) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """(…, 4) quaternions as qx qy qz qw (g2o order) to rotation matrices; normalizes first."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def yaw(R: np.ndarray) -> np.ndarray:
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+# ---------------------------------------------------------------- reading
+
+def _table(lines: list[str], width: int) -> np.ndarray:
+    # One split over the joined lines: ~10x faster than a per-line float() loop.
+    if not lines:
+        return np.zeros((0, width))
+    flat = np.array(" ".join(lines).split(), dtype=float)
+    if flat.size != len(lines) * width:
+        raise ValueError(f"expected {width} numbers per line")
+    return flat.reshape(len(lines), width)
+
+
+def _information(vals: np.ndarray, triu: list[tuple[int, int]], k: int) -> np.ndarray:
+    info = np.zeros((len(vals), k, k))
+    for n, (r, c) in enumerate(triu):
+        info[:, r, c] = info[:, c, r] = vals[:, n]
+    return info
+
+
+def read_g2o(path: str | Path) -> PoseGraphData:
+    """Read a 2D or 3D g2o (or TORO .graph) pose graph.
+
+    Without vertices (or with some missing) the initial estimate is the odometry chain:
+    composed along a spanning tree of the edges from the lowest id.
+    """
+    path = Path(path)
+    groups: dict[str, list[str]] = {}
+    for line in path.read_text().splitlines():
+        tag, _, rest = line.strip().partition(" ")
+        if tag:
+            groups.setdefault(tag, []).append(rest)
+    se2 = {t: groups.get(t, []) for t in ("VERTEX_SE2", "EDGE_SE2", "VERTEX2", "EDGE2")}
+    se3 = {t: groups.get(t, []) for t in ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT")}
+    if any(se2.values()) and any(se3.values()):
+        raise ValueError(f"{path}: mixes 2D and 3D poses")
+    if any(se3.values()):
+        v = _table(se3["VERTEX_SE3:QUAT"], 8)
+        e = _table(se3["EDGE_SE3:QUAT"], 30)
+        dim, vid, vR, vt = 3, v[:, 0], quat_to_rot(v[:, 4:8]), v[:, 1:4]
+        ei, ej, eR, et = e[:, 0], e[:, 1], quat_to_rot(e[:, 5:9]), e[:, 2:5]
+        info = _information(e[:, 9:], _TRIU_SE3, 6)
+    elif any(se2.values()):
+        v = np.vstack([_table(se2["VERTEX_SE2"], 4), _table(se2["VERTEX2"], 4)])
+        eg, et_ = _table(se2["EDGE_SE2"], 11), _table(se2["EDGE2"], 11)
+        e = np.vstack([eg, et_])
+        info = np.concatenate([_information(eg[:, 5:], _TRIU_G2O_SE2, 3),
+                               _information(et_[:, 5:], _TRIU_TORO, 3)])
+        dim, vid, vR, vt = 2, v[:, 0], rot2(v[:, 3]), v[:, 1:3]
+        ei, ej, eR, et = e[:, 0], e[:, 1], rot2(e[:, 4]), e[:, 2:4]
+    else:
+        raise ValueError(f"{path}: no SE2/SE3 edges")
+    ei, ej, vid = ei.astype(np.int64), ej.astype(np.int64), vid.astype(np.int64)
+    ids = np.unique(np.concatenate([vid, ei, ej]))
+    d = dim
+    R0 = np.broadcast_to(np.eye(d), (len(ids), d, d)).copy()
+    t0 = np.zeros((len(ids), d))
+    rows_v = np.searchsorted(ids, vid)
+    R0[rows_v], t0[rows_v] = vR, vt
+    g = PoseGraphData(dim=d, ids=ids, rotations=R0, translations=t0, has_initial=len(vid) == len(ids),
+                      i=np.searchsorted(ids, ei), j=np.searchsorted(ids, ej),
+                      rel_rotations=eR, rel_translations=et, information=info, name=path.stem)
+    if not g.has_initial:
+        R0, t0 = odometry_chain(g)
+        g = replace(g, rotations=R0, translations=t0)
+    return g
+
+
+def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Compose the measurements along a spanning tree from row 0 (at the identity).
+
+    The tree is a minimum spanning tree over the edges in mask (default: all) where odometry
+    edges are cheap and loops dear: with an unbroken odometry chain this is dead reckoning,
+    and gaps are bridged by as few loop closures as possible. Vertices that no edge reaches
+    stay at the identity.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+
+    mask = np.ones(g.num_edges, bool) if mask is None else np.asarray(mask, bool)
+    idx = np.flatnonzero(mask & (g.i != g.j))
+    cost = np.where(g.odometry[idx], 1.0, 1e3)
+    lo, hi = np.minimum(g.i[idx], g.j[idx]), np.maximum(g.i[idx], g.j[idx])
+    order = np.lexsort((cost, hi, lo))                    # per vertex pair, the cheapest edge first
+    lo, hi, cost, idx = lo[order], hi[order], cost[order], idx[order]
+    first = np.ones(len(idx), bool)
+    first[1:] = (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])
+    lo, hi, cost, idx = lo[first], hi[first], cost[first], idx[first]
+    n = g.num_poses
+    tree = minimum_spanning_tree(coo_matrix((cost, (lo, hi)), shape=(n, n)).tocsr())
+    edge_of = dict(zip(zip(lo.tolist(), hi.tolist()), idx.tolist()))
+    d = g.dim
+    R = np.broadcast_to(np.eye(d), (n, d, d)).copy()
+    t = np.zeros((n, d))
+    seen = np.zeros(n, bool)
+    sym = tree + tree.T
+    for root in range(n):                                 # one tree per connected component
+        if seen[root]:
+            continue
+        nodes, pred = breadth_first_order(sym, root, directed=False, return_predecessors=True)
+        seen[nodes] = True
+        for b in nodes[1:].tolist():
+            a = int(pred[b])
+            e = edge_of[(min(a, b), max(a, b))]
+            Rm, tm = g.rel_rotations[e], g.rel_translations[e]
+            if g.i[e] == a:                               # T_b = T_a T_ab
+                R[b], t[b] = R[a] @ Rm, t[a] + R[a] @ tm
+            else:                                         # T_b = T_a T_ba^-1
+                R[b] = R[a] @ Rm.T
+                t[b] = t[a] - R[b] @ tm
+    return R, t
+
+
+# ---------------------------------------------------------------- gtsam
+
+def information_gtsam(g: PoseGraphData) -> np.ndarray:
+    """The information matrices in gtsam's tangent order: Pose2 (x, y, theta) is the file's;
+    Pose3 is (rotation, translation), the file's blocks swapped (as gtsam.readG2o does)."""
+    if g.dim == 2:
+        return g.information
+    p = [3, 4, 5, 0, 1, 2]
+    return g.information[:, p][:, :, p]
+
+
+def isotropic_information(g: PoseGraphData) -> np.ndarray:
+    """Information matrices whose quadratic cost matches the SE-Sync objective to second order.
+
+    ||R(w) - I||_F^2 = 2 w^2 + O(w^4), so the rotation weight is 2 kappa (tangent order as gtsam)."""
+    kappa, tau = sesync_weights(g)
+    d, r = g.dim, (1 if g.dim == 2 else 3)
+    k = d + r
+    info = np.zeros((g.num_edges, k, k))
+    rot = slice(d, k) if d == 2 else slice(0, r)
+    tr = slice(0, d) if d == 2 else slice(r, k)
+    info[:, tr, tr] = tau[:, None, None] * np.eye(d)
+    info[:, rot, rot] = 2 * kappa[:, None, None] * np.eye(r)
+    return info
+
+
+def _noise_models(info: np.ndarray) -> list:
+    # Most files use a handful of distinct matrices: one noise model (one Cholesky) each.
+    k = info.shape[1]
+    cache: dict[bytes, object] = {}
+    out = []
+    for m in np.ascontiguousarray(info):
+        key = m.tobytes()
+        model = cache.get(key)
+        if model is None:
+            diag = np.diag(m).copy()
+            model = cache[key] = (gtsam.noiseModel.Diagonal.Precisions(diag) if np.count_nonzero(m) <= k
+                                  else gtsam.noiseModel.Gaussian.Information(m))
+        out.append(model)
+    return out
+
+
+def to_values(g: PoseGraphData, rotations=None, translations=None) -> gtsam.Values:
+    R = g.rotations if rotations is None else rotations
+    t = g.translations if translations is None else translations
+    values = gtsam.Values()
+    if g.dim == 2:
+        th = yaw(R)
+        for key, x, y, a in zip(g.ids.tolist(), t[:, 0].tolist(), t[:, 1].tolist(), th.tolist()):
+            values.insert(key, gtsam.Pose2(x, y, a))
+    else:
+        for key, Rk, tk in zip(g.ids.tolist(), R, t):
+            values.insert(key, gtsam.Pose3(gtsam.Rot3(Rk), tk))
+    return values
+
+
+def from_values(g: PoseGraphData, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """(rotations, translations) of the graph's vertices, rows as in g."""
+    if g.dim == 2:
+        p = gtsam.utilities.extractPose2(values)
+        keys = np.array(sorted(gtsam.utilities.allPose2s(values).keys()), np.int64)
+        rows = np.searchsorted(keys, g.ids)
+        return rot2(p[rows, 2]), p[rows, :2].copy()
+    p = gtsam.utilities.extractPose3(values)
+    keys = np.array(sorted(gtsam.utilities.allPose3s(values).keys()), np.int64)
+    rows = np.searchsorted(keys, g.ids)
+    return p[rows, :9].reshape(-1, 3, 3), p[rows, 9:].copy()
+
+
+def to_factor_graph(g: PoseGraphData, information: np.ndarray | None = None) -> gtsam.NonlinearFactorGraph:
+    """One BetweenFactor per edge, in edge order (factor index = edge index)."""
+    info = information_gtsam(g) if information is None else information
+    models = _noise_models(info)
+    graph = gtsam.NonlinearFactorGraph()
+    ki, kj = g.ids[g.i].tolist(), g.ids[g.j].tolist()
+    if g.dim == 2:
+        th = yaw(g.rel_rotations).tolist()
+        xs, ys = g.rel_translations[:, 0].tolist(), g.rel_translations[:, 1].tolist()
+        for a, b, x, y, t, m in zip(ki, kj, xs, ys, th, models):
+            graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(x, y, t), m))
+    else:
+        for a, b, Rm, tm, m in zip(ki, kj, g.rel_rotations, g.rel_translations, models):
+            graph.add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(gtsam.Rot3(Rm), tm), m))
+    return graph
+
+
+# ---------------------------------------------------------------- SE-Sync objective
+
+def sesync_weights(g: PoseGraphData) -> tuple[np.ndarray, np.ndarray]:
+    """(kappa, tau) per edge, as SE-Sync reads them from the information matrix."""
+    d = g.dim
+    cov = np.linalg.inv(g.information)
+    tau = d / np.trace(cov[:, :d, :d], axis1=1, axis2=2)
+    if d == 2:
+        kappa = g.information[:, 2, 2].copy()
+    else:
+        kappa = 3.0 / (2.0 * np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
+    return kappa, tau
+
+
+def sesync_objective(g: PoseGraphData, rotations: np.ndarray, translations: np.ndarray) -> float:
+    """sum_e kappa ||R_j - R_i R_ij||_F^2 + tau ||t_j - t_i - R_i t_ij||^2 (no 1/2)."""
+    kappa, tau = sesync_weights(g)
+    Ri, Rj, ti, tj = rotations[g.i], rotations[g.j], translations[g.i], translations[g.j]
+    dR = Rj - Ri @ g.rel_rotations
+    dt = tj - ti - np.einsum("mab,mb->ma", Ri, g.rel_translations)
+    return float(kappa @ np.einsum("mab,mab->m", dR, dR) + tau @ np.einsum("ma,ma->m", dt, dt))
+
+
+# ---------------------------------------------------------------- test data
+
+def inject_false_loops(g: PoseGraphData, fraction: float, rng: np.random.Generator,
+                       max_translation: float = 10.0) -> tuple[PoseGraphData, np.ndarray]:
+    """Append random loop closures so that `fraction` of all loop closures are false.
+
+    Each joins two random non-consecutive vertices with a uniformly random relative pose
+    (translation within +-max_translation per axis, any rotation) and the information of a
+    random true loop, so it cannot be told apart by its weight. Returns the graph and the
+    per-edge mask of the false ones.
+    """
+    if not 0 <= fraction < 1:
+        raise ValueError("fraction must be in [0, 1)")
+    loops = np.flatnonzero(~g.odometry)
+    n_true = len(loops) if len(loops) else g.num_edges
+    n = int(round(fraction / (1 - fraction) * n_true))
+    a = rng.integers(0, g.num_poses, size=4 * n + 16)
+    b = rng.integers(0, g.num_poses, size=4 * n + 16)
+    ok = np.abs(g.ids[a] - g.ids[b]) > 1
+    a, b = a[ok][:n], b[ok][:n]
+    d = g.dim
+    t = rng.uniform(-max_translation, max_translation, size=(n, d))
+    if d == 2:
+        R = rot2(rng.uniform(-np.pi, np.pi, size=n))
+    else:
+        R = quat_to_rot(rng.normal(size=(n, 4)))
+    info = g.information[rng.choice(loops if len(loops) else np.arange(g.num_edges), size=n)]
+    out = replace(g, i=np.concatenate([g.i, a]), j=np.concatenate([g.j, b]),
+                  rel_rotations=np.concatenate([g.rel_rotations, R]),
+                  rel_translations=np.concatenate([g.rel_translations, t]),
+                  information=np.concatenate([g.information, info]))
+    false = np.zeros(out.num_edges, bool)
+    false[g.num_edges:] = True
+    return out, false
