@@ -8,7 +8,8 @@ by (282 mm, 282 mm, 4.0 deg); every matcher starts from the identity. Reported:
 mean and standard deviation of the estimate over the noisy pairs, beside the paper,
 and the NEES of each match's own covariance (3 for an honest one).
 
-Corridor (figure 9): two scans 0.5 m apart in a 30 m hallway. The error ellipse of
+Corridor (figure 9): two scans 0.5 m apart in a 2 m wide hallway whose ends lie
+beyond the laser's 30 m range. The error ellipse of
 each matcher's covariance beside the scatter of its estimates: the uncertainty
 must lie along the corridor. Written as a PNG.
 """
@@ -90,7 +91,7 @@ def verdict(row) -> str:
 def corridor_experiment(names, n_pairs, seed, png: Path | None):
     """Figure 9: each matcher's covariance ellipse and the scatter of its estimates."""
     rng = np.random.default_rng(seed)
-    walls = corridor(30.0, 2.0)
+    walls = corridor(200.0, 2.0)  # its ends out of the laser's reach
     angles = -np.pi + np.radians(0.5) * np.arange(720)
     ref_pose = np.array([0.0, 1.0, 0.0])
     truth = np.array([0.5, 0.05, np.radians(2.0)])
@@ -134,7 +135,7 @@ def plot_corridor(rows, truth, png: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("error across corridor (cm)")
     axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Corridor (30 m x 2 m): match covariance vs estimate scatter", fontsize=10)
+    fig.suptitle("Corridor (2 m wide, ends out of range): match covariance vs estimate scatter", fontsize=10)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -165,7 +166,7 @@ def main() -> None:
               f"| {verdict(r)} |")
 
     cor = corridor_experiment(args.matchers, args.corridor_pairs, args.seed, args.png)
-    print(f"\nCorridor experiment (figure 9), {args.corridor_pairs} pairs, 30 m x 2 m hallway\n")
+    print(f"\nCorridor experiment (figure 9), {args.corridor_pairs} pairs, 2 m hallway, ends out of range\n")
     print("| matcher | major axis along corridor (|cos|) | sigma major / minor (m) | spread along / across (m) "
           "| flagged degenerate |")
     print("|---|---|---|---|---|")

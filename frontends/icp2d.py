@@ -35,7 +35,7 @@ class ICPConfig(BaseModel):
     # error does not shrink with the beam count. So the Hessian gives the shape
     # (a corridor stays degenerate) and the match counts as this many
     # independent residuals (calibrated in tests/test_covariance_realdata.py).
-    effective_points: float = Field(4.0, gt=0)
+    effective_points: float | None = Field(4.0, gt=0)
     covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
 
 
@@ -134,7 +134,6 @@ class PointToLineICP:
             return failed_match(pose, n, self.name, m, it)
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
-        # sigma2 floored at a millimetre: never trust a match beyond that.
         cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.effective_points),
                                  pose[2], cfg.covariance_floor)
         rmse = float(np.sqrt((r * r).mean()))

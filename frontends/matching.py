@@ -72,17 +72,20 @@ def tangent_covariance(cov_world: np.ndarray, theta: float, floor) -> np.ndarray
     return 0.5 * (cov + cov.T)
 
 
-def hessian_covariance(H: np.ndarray, sigma2: float, count: float, effective_points: float) -> np.ndarray:
+def hessian_covariance(H: np.ndarray, sigma2: float, count: float, effective_points: float | None) -> np.ndarray:
     """World-additive covariance of a least-squares fit: sigma2 H^-1, with correlated residuals.
 
-    Residuals of neighbouring beams are not independent (a wall's texture, the
-    reference's own noise), so a match counts as ``effective_points`` independent
-    residuals at most: the Hessian gives the shape (a corridor stays long), the
-    scale is calibrated on real relations. An H that cannot be inverted gives
-    the uninformative covariance.
+    A real laser's residuals are not independent (a wall's texture, range bias
+    with incidence, the reference's own noise): on ground-truth relations the
+    bare sigma2 H^-1 is 50-300x overconfident, so a match counts as
+    ``effective_points`` independent residuals at most: the Hessian gives the
+    shape (a corridor stays long), the scale is calibrated on real relations.
+    None: the residuals are independent (an ideal, simulated range finder).
+    An H that cannot be inverted gives the uninformative covariance.
     """
+    scale = 1.0 if effective_points is None else max(1.0, count / effective_points)
     try:
-        cov = max(sigma2, 1e-6) * np.linalg.inv(H) * max(1.0, count / effective_points)
+        cov = max(sigma2, 1e-8) * np.linalg.inv(H) * scale
     except np.linalg.LinAlgError:
         return UNINFORMATIVE.copy()
     if not np.all(np.isfinite(cov)):
