@@ -8,6 +8,6 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -e ".[test]"
+.venv/bin/python -m pip install --quiet -e ".[test,bench]"
 .venv/bin/zenloc --help > /dev/null
 echo "zenloc is set up in $(pwd)/.venv (run .venv/bin/zenloc --help)"

@@ -355,6 +355,9 @@ def _write_json(path: Path, figures: dict) -> None:
 # --------------------------------------------------------------------------- commands
 
 
+MATCHER_HELP = "2D scan matcher: icp, cox, ccf, idc or combined (overrides the config's pipeline.laser.matcher)"
+
+
 @app.command()
 def serve(
     listen: Optional[list[str]] = typer.Option(None, "--listen", help="endpoint to listen on (repeatable); "
@@ -409,9 +412,6 @@ def serve(
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
-
-
-MATCHER_HELP = "2D scan matcher: icp, cox, ccf, idc or combined (overrides the config's pipeline.laser.matcher)"
 
 
 def _load_config(config: Optional[Path], matcher: Optional[str]):

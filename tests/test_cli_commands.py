@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 
 from proto.errors import DecodeError, ValidationFailed
 from service import errors as E
+from frontends.laser2d import MATCHERS
 from service.cli import app, exit_code, relations_within
 from service.metrics import read_tum, write_tum
 from service.session import free_port
@@ -176,6 +177,29 @@ def test_python_dash_m_service_is_the_same_cli():
 
 
 # --------------------------------------------------------------------------- run
+
+
+def test_unknown_matcher_is_a_usage_error(tmp_path):
+    res = invoke("serve", "--matcher", "bogus")
+    assert res.exit_code == 2 and "unknown matcher 'bogus'" in res.stderr
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text('{"pipeline": {"laser": {"matcher": "bogus"}}}')
+    res = invoke("serve", "--config", cfg)
+    assert res.exit_code == 2 and "unknown 2D matcher" in res.stderr
+
+
+@pytest.mark.parametrize("matcher", MATCHERS)
+def test_run_with_each_matcher(tmp_path, matcher):
+    log = tmp_path / "corridor.clf"
+    stamps = write_carmen(log, scans=25)
+    rel = tmp_path / "corridor.relations"
+    write_relations(rel, [(stamps[k], stamps[k + 4], 0.2, 0.0, 0.0) for k in range(0, 20, 2)])
+    out = tmp_path / "figures.json"
+    res = invoke("run", log, "--relations", rel, "--json", out, "--no-progress", "--matcher", matcher)
+    assert res.exit_code == 0, res.stderr + res.stdout
+    figures = json.loads(out.read_text())
+    assert figures["matcher"] == matcher and figures["scans_acked"] == 25
+    assert figures["zenloc"]["trans_mean"] < 0.5 * figures["odometry"]["trans_mean"]
 
 
 def test_run_on_a_synthetic_log(tmp_path):
