@@ -1,0 +1,209 @@
+"""Extended Cox matcher (Gutmann et al., AMOS, sec 3.1): scan points against line segments.
+
+The reference is the line segments of the placed scans, not an a-priori map. The
+current scan is line-filtered (points off its own segments are clutter for a
+polygonal model), each point is assigned to the nearest reference SEGMENT (the
+finite one: a point beyond a wall's end must not snap to its extension), far
+assignments (> d_max) are dropped and only the best keep_fraction of the rest
+is used, then one Gauss-Newton step of point-to-line least squares on
+(x, y, theta); repeated to convergence.
+
+Covariance: sigma^2 H^-1 of the point-to-line residuals (shared hessian_covariance)
+plus what the reference segments' own fit noise adds: a segment's offset and
+direction error moves all its residuals together, which no count of points
+averages away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.stats import norm
+
+from .lines import LineConfig, Lines, concat_lines, extract_lines, line_filter, transform_lines
+from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from .se2 import wrap
+
+
+class CoxConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    d_max: float = Field(2.0, gt=0, description="assignments farther than this are dropped (m)")
+    keep_fraction: float = Field(0.8, gt=0, le=1, description="best share of assignments used")
+    max_iterations: int = Field(30, ge=1)
+    tolerance_xy: float = Field(1e-5, gt=0)
+    tolerance_theta: float = Field(1e-6, gt=0)
+    min_points: int = Field(20, ge=3, description="fewer used assignments: failed match")
+    min_segments: int = Field(2, ge=1, description="fewer reference segments: failed match")
+    # As in ICPConfig: neighbouring residuals are correlated on real scans, so the
+    # match counts as this many independent residuals (calibrated on real data).
+    effective_points: float = Field(4.0, gt=0)
+    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+    free_sigma: float = Field(0.05, gt=0, description="a direction the residuals pin down worse than this "
+                              "(bare 1-sigma, m; heading times the scan's radius) keeps the guess")
+    reference_noise: bool = Field(True, description="add the reference segments' fit noise to the covariance")
+    lines: LineConfig = LineConfig()
+
+
+@dataclass(frozen=True)
+class SegmentModel:
+    """Reference segments in one frame, as flat arrays for the N x M distance."""
+
+    lines: Lines
+    d: np.ndarray        # (M, 2) p1 - p0
+    inv_len2: np.ndarray  # (M,)
+
+    @classmethod
+    def build(cls, lines: Lines) -> "SegmentModel":
+        d = lines.p1 - lines.p0
+        return cls(lines, d, 1.0 / np.maximum((d * d).sum(1), 1e-12))
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+
+def _trim_consistency(keep: float) -> float:
+    """Factor that makes the variance of the best `keep` share of Gaussian residuals unbiased."""
+    if keep >= 1.0:
+        return 1.0
+    q = norm.ppf(0.5 + keep / 2)
+    return keep / (keep - 2 * q * norm.pdf(q))
+
+
+class ExtendedCox:
+    name = "cox"
+
+    def __init__(self, config: CoxConfig | None = None):
+        self.config = config or CoxConfig()
+        self._consistency = _trim_consistency(self.config.keep_fraction)
+
+    def describe(self, points: np.ndarray) -> Lines:
+        return extract_lines(points, self.config.lines)
+
+    def build_reference(self, placed) -> SegmentModel:
+        return SegmentModel.build(concat_lines([transform_lines(p, f) for p, f in placed]))
+
+    def _system(self, ref: SegmentModel, q_local, pose):
+        """Point-to-line residuals and Jacobian of the kept assignments at pose.
+
+        Each point goes to its nearest finite segment (N x M at once); residual and
+        Jacobian are those of the segment's infinite line.
+        """
+        L = ref.lines
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        px = c * q_local[:, 0] - s * q_local[:, 1]
+        py = s * q_local[:, 0] + c * q_local[:, 1]
+        qx, qy = px + pose[0], py + pose[1]
+        wx = qx[:, None] - L.p0[:, 0]
+        wy = qy[:, None] - L.p0[:, 1]
+        t = (wx * ref.d[:, 0] + wy * ref.d[:, 1]) * ref.inv_len2
+        np.clip(t, 0.0, 1.0, out=t)
+        wx -= t * ref.d[:, 0]
+        wy -= t * ref.d[:, 1]
+        d2 = wx * wx + wy * wy
+        seg = np.argmin(d2, axis=1)
+        dist = np.take_along_axis(d2, seg[:, None], axis=1)[:, 0]
+        # Within d_max, then the best keep_fraction by distance (the rest are outliers).
+        sel = np.flatnonzero(dist <= self.config.d_max ** 2)
+        k = int(np.ceil(self.config.keep_fraction * len(sel)))
+        if 0 < k < len(sel):
+            sel = sel[np.argpartition(dist[sel], k - 1)[:k]]
+        seg, px, py, qx, qy = seg[sel], px[sel], py[sel], qx[sel], qy[sel]
+        nx, ny = L.normal[seg, 0], L.normal[seg, 1]
+        r = nx * qx + ny * qy - L.rho[seg]
+        J = np.empty((len(sel), 3))
+        J[:, 0], J[:, 1], J[:, 2] = nx, ny, ny * px - nx * py
+        return J, r, seg, np.column_stack([qx, qy])
+
+    def match(self, reference: SegmentModel, points: np.ndarray, guess, prior_covariance=None) -> MatchResult:
+        """Place beam-ordered points (scan frame) on the reference segments, from guess.
+
+        prior_covariance (world-additive) makes the guess a soft prior, as in
+        PointToLineICP; the returned covariance is the scan's own, without it.
+        """
+        cfg = self.config
+        points = np.asarray(points, float)
+        n = len(points)
+        pose = np.array(guess, dtype=float)
+        if len(reference) < cfg.min_segments or n < cfg.min_points:
+            return failed_match(pose, n, self.name)
+        own = extract_lines(points, cfg.lines)
+        q_local = points[line_filter(points, own)]
+        if len(q_local) < cfg.min_points:
+            return failed_match(pose, n, self.name)
+        start = pose.copy()
+        prior_info = None if prior_covariance is None else np.linalg.inv(np.asarray(prior_covariance, float))
+        converged = False
+        it = 0
+        while it < cfg.max_iterations:
+            it += 1
+            J, r, _, _ = self._system(reference, q_local, pose)
+            if len(r) < cfg.min_points:
+                break
+            H, g = J.T @ J, J.T @ r
+            if prior_info is not None:
+                # Scan information in the units of the final covariance, plus the prior.
+                m = len(r)
+                info = max(1.0, m / cfg.effective_points) * max(float(r @ r) / m * self._consistency, 1e-6)
+                off = pose - start
+                off[2] = wrap(off[2])
+                H = H / info + prior_info
+                g = g / info + prior_info @ off
+            try:
+                delta = -self._step(H, g, r, q_local, prior_info is None)
+            except np.linalg.LinAlgError:
+                break
+            pose[:2] += delta[:2]
+            pose[2] = wrap(pose[2] + delta[2])
+            if np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta:
+                converged = True
+                break
+        J, r, seg, q = self._system(reference, q_local, pose)
+        m = len(r)
+        if m < cfg.min_points:
+            return failed_match(pose, n, self.name, m, it)
+        H = J.T @ J
+        # The kept residuals are the smaller ones: scale their variance back to the whole.
+        sigma2 = float(r @ r) / max(m - 3.0, 1.0) * self._consistency
+        cov = hessian_covariance(H, sigma2, m, cfg.effective_points)
+        if cfg.reference_noise and np.all(np.abs(cov) < 1e2):
+            cov = cov + self._reference_term(reference, H, J, seg, q)
+        cov = tangent_covariance(cov, pose[2], cfg.covariance_floor)
+        rmse = float(np.sqrt((r * r).mean()))
+        return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
+
+    def _step(self, H, g, r, q_local, truncate: bool):
+        """Gauss-Newton step, none along directions the scan leaves open (a corridor's length).
+
+        There the assignments at the segments' ends decide the step, so the pose
+        would wander with the noise; it stays at the guess and the covariance says so.
+        """
+        if not truncate:
+            return np.linalg.solve(H + 1e-12 * np.eye(3), g)
+        ell = max(float(np.sqrt((q_local ** 2).sum(1).mean())), 1e-3)
+        S = np.array([1.0, 1.0, 1.0 / ell])  # heading in metres at the scan's radius
+        w, V = np.linalg.eigh(H * S[:, None] * S[None, :])
+        sigma2 = max(float(r @ r) / len(r) * self._consistency, 1e-8)
+        inv = np.where(sigma2 / np.maximum(w, 1e-300) < self.config.free_sigma ** 2, 1.0 / np.maximum(w, 1e-300), 0.0)
+        return S * (V @ (inv * (V.T @ (S * g))))
+
+    @staticmethod
+    def _reference_term(ref: SegmentModel, H, J, seg, q):
+        """H^-1 (sum over segments of its offset and direction noise, shared by its residuals) H^-1."""
+        L = ref.lines
+        M = len(L)
+        # Residual error from segment k: d_rho + s * d_phi, s the along-line offset from its centroid.
+        tang = np.column_stack([-L.normal[:, 1], L.normal[:, 0]])
+        s = ((q - L.centroid[seg]) * tang[seg]).sum(1)
+        G = np.zeros((M, 3))
+        S = np.zeros((M, 3))
+        np.add.at(G, seg, J)
+        np.add.at(S, seg, J * s[:, None])
+        B = (G * L.rho_variance[:, None]).T @ G + (S * L.angle_variance[:, None]).T @ S
+        try:
+            Hi = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return np.zeros((3, 3))
+        out = Hi @ B @ Hi
+        return 0.5 * (out + out.T)
