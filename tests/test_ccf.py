@@ -1,0 +1,100 @@
+"""Extended ccf on the AMOS paper's sec 4.1 room, a non-perpendicular room, a corridor, bad scans."""
+
+import numpy as np
+import pytest
+
+from frontends.ccf import CCFConfig, ExtendedCCF
+from frontends.scan2d import ranges_to_points
+from frontends.se2 import compose
+from tests.sim2d import box_room, cast, corridor
+
+ANGLES = -np.pi + np.radians(0.5) * np.arange(720)
+HONEST = CCFConfig(effective_points=1e9, covariance_floor=(0.0, 0.0, 0.0))
+REF_POSE = np.array([2.0, 2.0, 0.0])
+TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
+
+
+def scan(walls, pose, rng, sigma=0.025, angles=ANGLES):
+    r = cast(walls, pose, angles, 30.0, sigma, rng)
+    return ranges_to_points(r, angles[0], angles[1] - angles[0], 0.0, 30.0)
+
+
+def tangent_error(pose, truth):
+    dw = pose - truth
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.array([c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1], dw[2]])
+
+
+@pytest.fixture(scope="module")
+def amos():
+    m, rng = ExtendedCCF(HONEST), np.random.default_rng(11)
+    walls, cur = box_room(10, 10), compose(REF_POSE, TRUTH)
+    out = []
+    for _ in range(100):
+        ref = m.build_reference([(np.zeros(3), m.describe(scan(walls, REF_POSE, rng)))])
+        out.append(m.match(ref, scan(walls, cur, rng), np.zeros(3)))
+    return out
+
+
+def test_amos_room_beats_the_bins(amos):
+    est = np.array([r.pose for r in amos])
+    assert not any(r.degenerate for r in amos)
+    mean, std = est.mean(0), est.std(0)
+    assert np.all(np.abs(mean[:2] - TRUTH[:2]) < 0.002)          # the paper's ccf: 280 for 282
+    assert abs(mean[2] - TRUTH[2]) < np.radians(0.02)
+    assert std[0] <= 0.0028 and std[1] <= 0.0030 and std[2] <= np.radians(0.04)
+    assert std[0] > 0 and std[1] > 0                               # a continuous estimate, not a bin
+
+
+def test_amos_room_covariance_is_consistent(amos):
+    nees = [tangent_error(r.pose, TRUTH) @ np.linalg.solve(r.covariance, tangent_error(r.pose, TRUTH)) for r in amos]
+    assert 1.5 < np.mean(nees) < 6.0
+    assert all(r.inliers > 400 and r.rmse < 0.04 for r in amos)
+
+
+def test_non_perpendicular_room():
+    # A parallelogram: walls at 0 and 60 degrees.
+    c = np.array([[0, 0], [10, 0], [10 + 4, 7], [4, 7]], float)
+    walls = np.array([[*c[i], *c[(i + 1) % 4]] for i in range(4)])
+    rng = np.random.default_rng(12)
+    m = ExtendedCCF(HONEST)
+    a = np.array([5.0, 2.0, 0.2])
+    truth = np.array([0.3, -0.2, np.radians(-6.0)])
+    ref = m.build_reference([(np.zeros(3), m.describe(scan(walls, a, rng, 0.01)))])
+    res = m.match(ref, scan(walls, compose(a, truth), rng, 0.01), np.zeros(3))
+    assert not res.degenerate
+    assert np.hypot(*(res.pose[:2] - truth[:2])) < 0.005 and abs(res.pose[2] - truth[2]) < np.radians(0.05)
+
+
+def test_corridor_is_degenerate_along_its_axis():
+    rng = np.random.default_rng(3)
+    walls = corridor(200, 3.0)
+    m = ExtendedCCF(HONEST)
+    ref = m.build_reference([(np.zeros(3), m.describe(scan(walls, (0, 1.5, 0.0), rng, 0.01)))])
+    res = m.match(ref, scan(walls, (0.3, 1.6, 0.01), rng, 0.01), np.array([0.3, 0.0, 0.0]))
+    evals, evecs = np.linalg.eigh(res.covariance[:2, :2])
+    assert abs(evecs[0, -1]) > 0.99
+    assert evals[-1] > 1e4 * evals[0]
+    assert res.degenerate
+    assert abs(res.pose[1] - 0.1) < 0.01 and abs(res.pose[0] - 0.3) < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["max_range", "five", "garbage", "empty_reference"])
+def test_bad_scans_fail_without_exceptions(kind):
+    rng = np.random.default_rng(5)
+    m = ExtendedCCF()
+    good = scan(box_room(10, 10), REF_POSE, rng)
+    ref = m.build_reference([(np.zeros(3), m.describe(good))])
+    if kind == "max_range":
+        pts = ranges_to_points(np.full(720, 30.0), ANGLES[0], ANGLES[1] - ANGLES[0], 0.0, 30.0)
+    elif kind == "five":
+        pts = good[:5]
+    elif kind == "garbage":
+        pts = rng.uniform(-15, 15, (300, 2))
+    else:
+        pts = good
+        ref = m.build_reference([(np.zeros(3), m.describe(np.zeros((0, 2))))])
+    res = m.match(ref, pts, np.array([0.1, 0.2, 0.3]))
+    assert res.degenerate and res.matcher == "ccf"
+    if kind != "garbage":
+        assert not res.converged and np.allclose(res.pose, [0.1, 0.2, 0.3])
