@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import norm
+from scipy.special import ndtri
 
 from .lines import LineConfig, Lines, concat_lines, extract_lines, line_filter, transform_lines
 from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
@@ -67,8 +67,8 @@ def _trim_consistency(keep: float) -> float:
     """Factor that makes the variance of the best `keep` share of Gaussian residuals unbiased."""
     if keep >= 1.0:
         return 1.0
-    q = norm.ppf(0.5 + keep / 2)
-    return keep / (keep - 2 * q * norm.pdf(q))
+    q = float(ndtri(0.5 + keep / 2))
+    return keep / (keep - 2 * q * np.exp(-0.5 * q * q) / np.sqrt(2 * np.pi))
 
 
 class ExtendedCox:
@@ -136,9 +136,11 @@ class ExtendedCox:
         prior_info = None if prior_covariance is None else np.linalg.inv(np.asarray(prior_covariance, float))
         converged = False
         it = 0
+        system = None
         while it < cfg.max_iterations:
             it += 1
-            J, r, _, _ = self._system(reference, q_local, pose)
+            system = self._system(reference, q_local, pose)
+            J, r = system[0], system[1]
             if len(r) < cfg.min_points:
                 break
             H, g = J.T @ J, J.T @ r
@@ -159,7 +161,8 @@ class ExtendedCox:
             if np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta:
                 converged = True
                 break
-        J, r, seg, q = self._system(reference, q_local, pose)
+        # Converged: the last linearization is at the pose to within the tolerance, reuse it.
+        J, r, seg, q = system if converged else self._system(reference, q_local, pose)
         m = len(r)
         if m < cfg.min_points:
             return failed_match(pose, n, self.name, m, it)
