@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.stats import chi2
 
 from graph.g2o import (PoseGraphData, from_values, information_gtsam, isotropic_information, odometry_chain,
                        to_factor_graph, to_values)
@@ -33,7 +34,13 @@ class BatchConfig(BaseModel):
     robust: bool = False
     # A loop stays an inlier while its whitened squared error is below this chi-square quantile.
     inlier_probability: float = Field(0.99, gt=0, lt=1)
-    gnc_max_iterations: int = Field(100, ge=1)
+    # GNC's mu grows by this factor per step (gtsam's default 1.4); fewer steps, faster, coarser.
+    gnc_mu_step: float = Field(1.4, gt=1)
+    # After a first GNC pass, the residuals of the kept edges measure how wide the file's
+    # covariances are; if their scale (median whitened r^2 / chi-square median) is below this,
+    # a second pass runs with the threshold scaled to it. 0 disables.
+    recalibrate_below: float = Field(0.5, ge=0, le=1)
+    recalibrate_passes: int = Field(3, ge=0)
     # LM tolerance inside each GNC step: the weights converge long before the poses do,
     # and the final pass on the kept edges restores full accuracy.
     gnc_inner_relative_tol: float = Field(1e-4, ge=0)
@@ -56,12 +63,12 @@ class BatchResult:
         return np.flatnonzero(self.kept & ~g.odometry)
 
 
-def _prior(g: PoseGraphData, values: gtsam.Values):
+def _prior(g: PoseGraphData, pose=None):
     # Fixes the gauge only: the optimum can always satisfy it exactly, so its weight is moot.
     k = int(g.ids[0])
     if g.dim == 2:
-        return gtsam.PriorFactorPose2(k, values.atPose2(k), gtsam.noiseModel.Unit.Create(3))
-    return gtsam.PriorFactorPose3(k, values.atPose3(k), gtsam.noiseModel.Unit.Create(6))
+        return gtsam.PriorFactorPose2(k, pose or gtsam.Pose2(), gtsam.noiseModel.Unit.Create(3))
+    return gtsam.PriorFactorPose3(k, pose or gtsam.Pose3(), gtsam.noiseModel.Unit.Create(6))
 
 
 def _lm_params(config: BatchConfig, relative_tol: float | None = None) -> gtsam.LevenbergMarquardtParams:
@@ -72,23 +79,25 @@ def _lm_params(config: BatchConfig, relative_tol: float | None = None) -> gtsam.
     return p
 
 
-def chordal_initial(g: PoseGraphData) -> gtsam.Values:
+def chordal_initial(g: PoseGraphData, graph: gtsam.NonlinearFactorGraph | None = None,
+                    diagonal: bool = False) -> gtsam.Values:
     """Rotations first (linear in 2D: LAGO; chordal relaxation in 3D), then translations.
 
-    Both gtsam routines read only the noise model's diagonal (LAGO rejects full ones), so
-    they get the isotropic weights."""
-    graph = to_factor_graph(g, isotropic_information(g))
-    k = int(g.ids[0])
+    graph: the problem's factor graph with a prior on row 0, reused when it suits; LAGO reads
+    only diagonal noise models and rejects full ones, so in 2D it is reused only if diagonal."""
+    if graph is None or (g.dim == 2 and not diagonal):
+        graph = to_factor_graph(g, isotropic_information(g))
+        graph.add(_prior(g))
     if g.dim == 2:
-        graph.add(gtsam.PriorFactorPose2(k, gtsam.Pose2(), gtsam.noiseModel.Unit.Create(3)))
         return gtsam.lago.initialize(graph)
-    graph.add(gtsam.PriorFactorPose3(k, gtsam.Pose3(), gtsam.noiseModel.Unit.Create(6)))
     return gtsam.InitializePose3.initialize(graph)
 
 
-def initial_values(g: PoseGraphData, method: str) -> gtsam.Values:
+def initial_values(g: PoseGraphData, method: str, graph: gtsam.NonlinearFactorGraph | None = None,
+                   diagonal: bool = False) -> gtsam.Values:
+    """graph, diagonal: see chordal_initial; the other methods ignore them."""
     if method == "chordal":
-        return chordal_initial(g)
+        return chordal_initial(g, graph, diagonal)
     if method == "odometry":
         return to_values(g, *odometry_chain(g))
     if method == "file":
@@ -96,32 +105,51 @@ def initial_values(g: PoseGraphData, method: str) -> gtsam.Values:
     raise ValueError(method)
 
 
+def _file_pose(g: PoseGraphData, row: int):
+    if g.dim == 2:
+        return gtsam.Pose2(*g.translations[row], float(np.arctan2(g.rotations[row, 1, 0], g.rotations[row, 0, 0])))
+    return gtsam.Pose3(gtsam.Rot3(g.rotations[row]), g.translations[row])
+
+
 def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     config = config or BatchConfig()
     t0 = time.perf_counter()
     init = config.init if config.init != "auto" else ("odometry" if config.robust else "chordal")
-    values = initial_values(g, init)
-    t_init = time.perf_counter() - t0
     info = isotropic_information(g) if config.weights == "sesync" else information_gtsam(g)
     graph = to_factor_graph(g, info)
-    graph.add(_prior(g, values))
+    # The prior holds row 0 where the initialization puts it: the identity, except for the file's.
+    graph.add(_prior(g, _file_pose(g, 0) if init == "file" else None))
+    k = info.shape[1]
+    diagonal = not np.any(info * (1 - np.eye(k)))
+    values = initial_values(g, init, graph, diagonal)
+    t_init = time.perf_counter() - t0
     seconds = {"init": t_init}
     kept = weights = None
     if config.robust:
         t1 = time.perf_counter()
         params = gtsam.GncLMParams(_lm_params(config, config.gnc_inner_relative_tol))
         params.setLossType(gtsam.GncLossType.TLS)
-        params.setMaxIterations(config.gnc_max_iterations)
-        known = np.flatnonzero(g.odometry).tolist() + [g.num_edges]     # + the gauge prior
-        params.setKnownInliers(known)
-        gnc = gtsam.GncLMOptimizer(graph, values, params)
-        gnc.setInlierCostThresholdsAtProbability(config.inlier_probability)
-        values = gnc.optimize()
-        weights = np.asarray(gnc.getWeights())[: g.num_edges]
+        params.setLambdaStep(config.gnc_mu_step)
+        params.setKnownInliers(np.flatnonzero(g.odometry).tolist() + [g.num_edges])   # + the gauge prior
+        dof = info.shape[1]
+        threshold = 0.5 * chi2.ppf(config.inlier_probability, dof)   # on gtsam's error, 1/2 r^2
+        values, w = _gnc(graph, values, params, threshold)
+        total_scale = 1.0
+        for _ in range(config.recalibrate_passes):
+            # The file's covariances can be far wider than the residuals (intel, w100): then a
+            # false loop can bend the graph within every edge's threshold. Tighten the
+            # threshold to the measured noise and rerun from the weights found, until it holds.
+            scale = _noise_scale(graph, values, w, dof) / total_scale
+            if scale >= config.recalibrate_below:
+                break
+            total_scale *= scale
+            values, w = _gnc(graph, values, params, threshold * total_scale, w)
+        seconds["noise_scale"] = total_scale
+        weights = w[: g.num_edges]
         kept = weights > 0.5
         seconds["gnc"] = time.perf_counter() - t1
         graph = to_factor_graph(g.subset(kept), info[kept])
-        graph.add(_prior(g, values))
+        graph.add(_prior(g, _file_pose(g, 0) if init == "file" else None))
     t2 = time.perf_counter()
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(config))
     values = lm.optimize()
@@ -131,12 +159,32 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     return BatchResult(R, t, values, init, lm.iterations(), graph.error(values), seconds, kept, weights)
 
 
-def ate_rmse(reference: np.ndarray, estimate: np.ndarray) -> float:
-    """RMS position error after the rigid (no scale) alignment of estimate onto reference."""
+def _gnc(graph, values, params, threshold: float, weights: np.ndarray | None = None):
+    gnc = gtsam.GncLMOptimizer(graph, values, params)
+    gnc.setInlierCostThresholds(float(threshold))
+    if weights is not None:
+        gnc.setWeights(weights)
+    result = gnc.optimize()
+    return result, np.asarray(gnc.getWeights(), float)
+
+
+def _noise_scale(graph, values, weights: np.ndarray, dof: int) -> float:
+    kept = np.flatnonzero(weights[:-1] > 0.5)            # the last factor is the gauge prior
+    r2 = np.fromiter((2 * graph.at(int(n)).error(values) for n in kept), float, len(kept))
+    return float(np.median(r2) / chi2.ppf(0.5, dof)) if len(kept) else 1.0
+
+
+def aligned_errors(reference: np.ndarray, estimate: np.ndarray) -> np.ndarray:
+    """Per-pose position error after the rigid (no scale) alignment of estimate onto reference."""
     a, b = np.asarray(estimate, float), np.asarray(reference, float)
     ca, cb = a.mean(0), b.mean(0)
     u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
     s = np.eye(a.shape[1])
     s[-1, -1] = np.sign(np.linalg.det(u @ vt))
     R = (u @ s @ vt).T                       # Kabsch: R (a - ca) ~ b - cb
-    return float(np.sqrt(np.mean(np.sum(((a - ca) @ R.T - (b - cb)) ** 2, axis=1))))
+    return np.linalg.norm((a - ca) @ R.T - (b - cb), axis=1)
+
+
+def ate_rmse(reference: np.ndarray, estimate: np.ndarray) -> float:
+    """Absolute trajectory error: RMS of aligned_errors."""
+    return float(np.sqrt(np.mean(aligned_errors(reference, estimate) ** 2)))

@@ -1,0 +1,73 @@
+"""Outlier benchmark: random false loop closures in real pose graphs, solved in robust mode.
+
+    nice -n 10 .venv/bin/python benchmarks/bench_outliers.py [--graphs intel M3500 city10000]
+        [--rates 0.1 0.3 0.5] [--seed 0] [--markdown]
+
+For each graph and rate, graph.g2o.inject_false_loops appends random loops (seeded) until
+that fraction of all loop closures is false; graph.batch.solve(robust=True) runs GNC-TLS with
+the odometry chain as known inliers. The reference is the outlier-free graph solved by the
+same solver without robust mode; ATE = RMS position error after rigid alignment (target <= 5 cm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from graph.batch import BatchConfig, aligned_errors, ate_rmse, solve  # noqa: E402
+from graph.g2o import inject_false_loops, read_g2o  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "posegraphs"
+TARGET_ATE = 0.05
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--graphs", nargs="*", default=["intel", "M3500", "city10000"])
+    ap.add_argument("--rates", nargs="*", type=float, default=[0.1, 0.3, 0.5])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--markdown", action="store_true")
+    args = ap.parse_args()
+    head = ("graph", "false-loop rate", "true / false loops", "false kept", "true kept", "ATE vs outlier-free (m)",
+            "max error (m)", "robust solve (s)", "ATE <= 5 cm")
+    rows = []
+    for name in args.graphs:
+        g = read_g2o(DATA / f"{name}.g2o")
+        ref = solve(g)
+        for rate in args.rates:
+            bad, false = inject_false_loops(g, rate, np.random.default_rng(args.seed))
+            print(f"... {name} {rate:.0%}: {false.sum()} false loops", file=sys.stderr, flush=True)
+            t = time.perf_counter()
+            r = solve(bad, BatchConfig(robust=True))
+            dt = time.perf_counter() - t
+            true_loops = ~bad.odometry & ~false
+            ate = ate_rmse(ref.translations, r.translations)
+            err = aligned_errors(ref.translations, r.translations)
+            row = (name, f"{rate:.0%}", f"{true_loops.sum():,} / {false.sum():,}",
+                   f"{(r.kept & false).sum()} / {false.sum()}", f"{(r.kept & true_loops).sum()} / {true_loops.sum()}",
+                   f"{ate:.4f}", f"{err.max():.4f}", f"{dt:.1f}", "yes" if ate <= TARGET_ATE else "NO")
+            rows.append(row)
+            print("    " + " | ".join(row), file=sys.stderr, flush=True)
+    if args.markdown:
+        print(f"seed {args.seed}")
+        print()
+        print("| " + " | ".join(head) + " |")
+        print("|" + "---|" * len(head))
+        for row in rows:
+            print("| " + " | ".join(row) + " |")
+    else:
+        for row in rows:
+            print()
+            for h, v in zip(head, row):
+                print(f"  {h:26s} {v}")
+
+
+if __name__ == "__main__":
+    main()

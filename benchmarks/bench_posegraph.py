@@ -1,0 +1,145 @@
+"""Pose-graph benchmark: zenloc's batch solver on g2o files vs SE-Sync's published optima and
+vs a plain gtsam script run in the same process.
+
+    nice -n 10 .venv/bin/python benchmarks/bench_posegraph.py [names...] [--repeat 3] [--markdown]
+
+Objective: SE-Sync's (Rosen et al., IJRR 2019), re-evaluated on each solution by
+graph.g2o.sesync_objective. zenloc solves with weights="sesync" (isotropic weights equal to
+that objective to second order) from its chordal initialization; the "file/odometry init"
+column is the same solver started from the file's vertices (or the odometry chain when the
+file has none).
+
+Time: wall clock from the file path to the optimized poses, best of --repeat, zenloc and
+gtsam alternating. The plain gtsam script: gtsam.readG2o (load2D for TORO .graph), a prior on
+the first pose, LAGO (2D) / InitializePose3 (3D), then LM with the same parameters; it keeps
+the file's information matrices (LAGO needs diagonal ones: for a file with full matrices the
+script rebuilds the factors with their diagonal, as a gtsam user would).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from graph.batch import BatchConfig, _lm_params, solve  # noqa: E402
+from graph.g2o import from_values, read_g2o, sesync_objective  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "posegraphs"
+GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
+
+# SE-Sync's published optimal values (../shared/data/README.md).
+PUBLISHED = {"intel": 5.235e1, "manhattan": 6.432e3, "city10000": 6.386e2, "sphere2500": 1.687e3,
+             "parking-garage": 1.263e0}
+TARGET_GAP = 0.1e-2
+TARGET_RATIO = 1.1
+FILES = {
+    "intel": DATA / "intel.g2o", "manhattan": DATA / "manhattan.g2o", "city10000": DATA / "city10000.g2o",
+    "sphere2500": DATA / "sphere2500.g2o", "parking-garage": DATA / "parking-garage.g2o",
+    "M3500": DATA / "M3500.g2o", "MIT": DATA / "MIT.g2o", "FR079": DATA / "FR079.g2o",
+    "kitti_00": DATA / "kitti_00.g2o", "smallGrid3D": DATA / "smallGrid3D.g2o",
+    "w10000": GTSAM_DATA / "w10000.graph",
+}
+CONFIG = BatchConfig(weights="sesync")
+
+
+def zenloc(path: Path, config: BatchConfig = CONFIG):
+    t = time.perf_counter()
+    g = read_g2o(path)
+    r = solve(g, config)
+    return time.perf_counter() - t, g, r
+
+
+def plain_gtsam(path: Path, dim: int) -> tuple[float, gtsam.Values, str]:
+    """The same job written directly against gtsam; returns (seconds, values, init used)."""
+    t = time.perf_counter()
+    if path.suffix == ".graph":
+        graph, initial = gtsam.load2D(str(path))
+    else:
+        graph, initial = gtsam.readG2o(str(path), dim == 3)
+    k0 = min(graph.keys())
+    if dim == 3:
+        graph.add(gtsam.PriorFactorPose3(k0, gtsam.Pose3(), gtsam.noiseModel.Unit.Create(6)))
+        initial, how = gtsam.InitializePose3.initialize(graph), "InitializePose3"
+    else:
+        graph.add(gtsam.PriorFactorPose2(k0, gtsam.Pose2(), gtsam.noiseModel.Unit.Create(3)))
+        try:
+            initial, how = gtsam.lago.initialize(graph), "lago"
+        except (ValueError, RuntimeError):       # LAGO takes diagonal noise models only
+            lg = gtsam.NonlinearFactorGraph()
+            for n in range(graph.size() - 1):
+                f = graph.at(n)
+                cov = np.linalg.inv(f.noiseModel().information())
+                lg.add(gtsam.BetweenFactorPose2(f.keys()[0], f.keys()[1], f.measured(),
+                                                gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(cov)))))
+            lg.add(graph.at(graph.size() - 1))
+            initial, how = gtsam.lago.initialize(lg), "lago (diagonal)"
+    values = gtsam.LevenbergMarquardtOptimizer(graph, initial, _lm_params(CONFIG)).optimize()
+    return time.perf_counter() - t, values, how
+
+
+def gap(f: float, name: str) -> str:
+    p = PUBLISHED.get(name)
+    return f"{f:.6g}" + (f" ({(f / p - 1) * 100:+.3f} %)" if p else "")
+
+
+def run(name: str, repeat: int) -> tuple:
+    path = FILES[name]
+    z_times, g_times = [], []
+    for _ in range(repeat):
+        tz, g, r = zenloc(path)
+        tg, gv, how = plain_gtsam(path, g.dim)
+        z_times.append(tz)
+        g_times.append(tg)
+    fz = sesync_objective(g, r.rotations, r.translations)
+    fg = sesync_objective(g, *from_values(g, gv))
+    alt = "file" if g.has_initial else "odometry"
+    _, _, r2 = zenloc(path, CONFIG.model_copy(update={"init": alt}))
+    f2 = sesync_objective(g, r2.rotations, r2.translations)
+    tz, tg = min(z_times), min(g_times)
+    p = PUBLISHED.get(name)
+    obj_ok = None if p is None else abs(fz / p - 1) <= TARGET_GAP
+    alt_ok = None if p is None else abs(f2 / p - 1) <= TARGET_GAP
+    time_ok = tz <= TARGET_RATIO * tg
+    met = "—" if p is None else ("yes" if obj_ok else "NO")
+    return (name, f"{g.dim}D", f"{g.num_poses:,} / {g.num_edges:,}", f"{p:.4g}" if p else "—",
+            gap(fz, name), f"{alt}: {gap(f2, name)}" + ("" if alt_ok is None or alt_ok else " NO"),
+            f"{gap(fg, name)} [{how}]",
+            f"{tz:.3f} (init {r.seconds['init']:.3f}, LM {r.seconds['optimize']:.3f}, {r.iterations} it)",
+            f"{tg:.3f}", f"{tz / tg:.2f}", met, "yes" if time_ok else "NO")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("names", nargs="*", default=list(FILES))
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--markdown", action="store_true")
+    args = ap.parse_args()
+    head = ("graph", "dim", "poses / edges", "published f*", "zenloc f (gap)", "zenloc from file/odometry init",
+            "plain gtsam f (gap) [init]", "zenloc s", "plain gtsam s", "time ratio", "objective <= 0.1 %",
+            "time <= 1.1x")
+    rows = []
+    for name in args.names:
+        print(f"... {name}", file=sys.stderr, flush=True)
+        rows.append(run(name, args.repeat))
+    if args.markdown:
+        print("| " + " | ".join(head) + " |")
+        print("|" + "---|" * len(head))
+        for row in rows:
+            print("| " + " | ".join(row) + " |")
+    else:
+        for row in rows:
+            print()
+            for h, v in zip(head, row):
+                print(f"  {h:32s} {v}")
+
+
+if __name__ == "__main__":
+    main()
