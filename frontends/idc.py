@@ -33,6 +33,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+
+try:  # the contract is moving to a MatchNoise model; take whichever this checkout has
+    from .matching import MatchNoise
+except ImportError:  # pragma: no cover
+    MatchNoise = None
 from .reduce import ReducedScan, reduce_points
 from .scan2d import estimate_normals
 from .se2 import transform_points, wrap
@@ -61,7 +66,7 @@ class IDCConfig(BaseModel):
     normal_radius: float = Field(0.5, gt=0)
     # Scale of the covariance (see ICPConfig): the Hessian gives the shape, the
     # match counts as this many independent residuals at most.
-    effective_points: float = Field(4.0, gt=0)
+    effective_points: float | None = Field(4.0, gt=0, description="None: independent residuals")
     covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
 
 
@@ -196,7 +201,8 @@ class ExtendedIDC:
                 H, g, info = _point_equations(rot[ok_cp], e_cp[ok_cp], cfg.huber)
             if prior_info is not None:
                 # In the units of the final covariance, as PointToLineICP does.
-                scale = info * max(1.0, ok_cp.sum() / cfg.effective_points)
+                eff = cfg.effective_points
+                scale = info * (1.0 if eff is None else max(1.0, ok_cp.sum() / eff))
                 off = pose - guess
                 off[2] = wrap(off[2])
                 H, g = H / scale + prior_info, g / scale + prior_info @ off
@@ -275,8 +281,9 @@ class ExtendedIDC:
             wp = _huber(np.sqrt(d2), cfg.huber)
             H, _, _ = _point_equations(rot, np.zeros_like(rot), cfg.huber, wp)
             sigma2 = float((wp * d2).sum() / max(2.0 * wp.sum() - 3.0, 1.0))
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.effective_points),
-                                 pose[2], cfg.covariance_floor)
+        noise = cfg.effective_points if MatchNoise is None else \
+            MatchNoise(effective_points=cfg.effective_points, floor=cfg.covariance_floor)
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), noise), pose[2], cfg.covariance_floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose.copy(), cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
