@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from frontends.laser2d import MATCHERS, Laser2DConfig, make_matcher  # noqa: E402
+from frontends.laser2d import MATCHERS, Laser2DConfig, ideal_sensor, make_matcher  # noqa: E402
 from frontends.se2 import compose, wrap  # noqa: E402
 from tests.sim2d import AMOS_TRUTH, amos_pair, corridor, scan_points  # noqa: E402
 
@@ -66,13 +66,17 @@ def room(names, n_pairs, seed):
     pairs = [amos_pair(rng) for _ in range(n_pairs)]
     rows = []
     for name in names:
-        matcher = make_matcher(name, Laser2DConfig(matcher=name))
+        # The simulated laser is ideal, and the matcher is told so; the defaults are
+        # calibrated for real lasers (their NEES here is reported beside).
+        matcher = make_matcher(name, ideal_sensor(Laser2DConfig(matcher=name)))
         est, nees, ms, degenerate, _ = run_pairs(matcher, pairs, AMOS_TRUTH)
+        _, nees_real, _, _, _ = run_pairs(make_matcher(name, Laser2DConfig(matcher=name)), pairs[:100], AMOS_TRUTH)
         mean = est.mean(axis=0)
         std = est.std(axis=0, ddof=1)
         rows.append(dict(name=name, mean=(mean[0] * 1e3, mean[1] * 1e3, np.degrees(mean[2])),
                          std=(std[0] * 1e3, std[1] * 1e3, np.degrees(std[2])),
                          nees_mean=float(nees.mean()), nees_median=float(np.median(nees)),
+                         nees_real=float(nees_real.mean()),
                          ms_median=float(np.median(ms)), degenerate=degenerate))
     return rows
 
@@ -100,7 +104,7 @@ def corridor_experiment(names, n_pairs, seed, png: Path | None):
               scan_points(walls, cur_pose, angles, 30.0, 0.025, rng)) for _ in range(n_pairs)]
     out = []
     for name in names:
-        matcher = make_matcher(name, Laser2DConfig(matcher=name))
+        matcher = make_matcher(name, ideal_sensor(Laser2DConfig(matcher=name)))
         # Start from the odometry-like guess 0.2 m short along the corridor.
         guess = truth + np.array([-0.2, 0.0, 0.0])
         est, nees, _, degenerate, cov = run_pairs(matcher, pairs, truth, guess)
@@ -154,15 +158,15 @@ def main() -> None:
     rows = room(args.matchers, args.pairs, args.seed)
     print(f"\nRoom experiment (paper sec. 4.1, figure 8), {args.pairs} noisy pairs, truth 282 mm, 282 mm, 4.0 deg\n")
     print("| matcher | mean dx, dy (mm), da (deg) | sigma x, y (mm), a (deg) | paper mean | paper sigma "
-          "| NEES mean / median (3 = honest) | ms per match | verdict |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| NEES mean / median (3 = honest) | NEES, real-laser noise model | ms per match | verdict |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         p = PAPER.get(r["name"])
         pm = "-" if p is None else f"{p[0][0]} / {p[0][1]} / {p[0][2]:.1f}"
         ps = "-" if p is None else f"{p[1][0]:.1f} / {p[1][1]:.1f} / {p[1][2]:.2f}"
         m, s = r["mean"], r["std"]
         print(f"| {r['name']} | {m[0]:.1f} / {m[1]:.1f} / {m[2]:.3f} | {s[0]:.2f} / {s[1]:.2f} / {s[2]:.3f} "
-              f"| {pm} | {ps} | {r['nees_mean']:.2f} / {r['nees_median']:.2f} | {r['ms_median']:.2f} "
+              f"| {pm} | {ps} | {r['nees_mean']:.2f} / {r['nees_median']:.2f} | {r['nees_real']:.2f} | {r['ms_median']:.2f} "
               f"| {verdict(r)} |")
 
     cor = corridor_experiment(args.matchers, args.corridor_pairs, args.seed, args.png)

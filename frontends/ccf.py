@@ -29,7 +29,7 @@ from scipy import fft as sfft
 
 from .cox import SegmentModel
 from .lines import LineConfig, Lines, concat_lines, extract_lines, transform_lines
-from .matching import UNINFORMATIVE, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from .matching import MatchNoise, MatchResult, UNINFORMATIVE, failed_match, hessian_covariance, is_degenerate, tangent_covariance
 from .se2 import rotate_vectors, transform_points, wrap
 
 
@@ -47,8 +47,7 @@ class CCFConfig(BaseModel):
     min_points: int = Field(20, ge=3, description="fewer line points (either scan, per direction): no match")
     min_correlation: float = Field(0.2, ge=0, le=1, description="normalized correlation peak below this: no match")
     inlier_distance: float = Field(0.1, gt=0, description="point-to-segment distance counted as inlier (m)")
-    effective_points: float = Field(4.0, gt=0, description="as ICPConfig/CoxConfig: independent points at most")
-    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+    noise: MatchNoise = MatchNoise()
     lines: LineConfig = LineConfig()
 
 
@@ -244,9 +243,9 @@ class ExtendedCCF:
         M[:2, 2] = -Ni @ np.array(abar)
         M[2, 2] = 1.0
         cov0 = M @ np.diag([var[0], var[1], var_theta]) @ M.T
-        # The shared scale rule: sigma^2 H^-1, at most effective_points independent points.
-        cov = hessian_covariance(np.linalg.inv(cov0), 1.0, used, cfg.effective_points)
-        cov = tangent_covariance(cov, pose[2], cfg.covariance_floor)
+        # The shared scale rule: sigma^2 H^-1, widened by the noise model.
+        cov = hessian_covariance(np.linalg.inv(cov0), 1.0, used, cfg.noise)
+        cov = tangent_covariance(cov, pose[2], cfg.noise.floor)
         inliers, rmse = _residuals(reference.segments, C.points, pose, cfg.inlier_distance)
         return MatchResult(pose, cov, inliers, n, rmse, 1, True, self.name, single or is_degenerate(cov))
 

@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.special import ndtri
 
 from .lines import LineConfig, Lines, concat_lines, extract_lines, line_filter, transform_lines
-from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
 from .se2 import wrap
 
 
@@ -38,8 +38,7 @@ class CoxConfig(BaseModel):
     min_segments: int = Field(2, ge=1, description="fewer reference segments: failed match")
     # As in ICPConfig: neighbouring residuals are correlated on real scans, so the
     # match counts as this many independent residuals (calibrated on real data).
-    effective_points: float = Field(4.0, gt=0)
-    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+    noise: MatchNoise = MatchNoise()
     free_sigma: float = Field(0.05, gt=0, description="a direction the residuals pin down worse than this "
                               "(bare 1-sigma, m; heading times the scan's radius) keeps the guess")
     reference_noise: bool = Field(True, description="add the reference segments' fit noise to the covariance")
@@ -147,7 +146,7 @@ class ExtendedCox:
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
                 m = len(r)
-                info = max(1.0, m / cfg.effective_points) * max(float(r @ r) / m * self._consistency, 1e-6)
+                info = cfg.noise.scale(m) * max(float(r @ r) / m * self._consistency, 1e-6)
                 off = pose - start
                 off[2] = wrap(off[2])
                 H = H / info + prior_info
@@ -169,10 +168,10 @@ class ExtendedCox:
         H = J.T @ J
         # The kept residuals are the smaller ones: scale their variance back to the whole.
         sigma2 = float(r @ r) / max(m - 3.0, 1.0) * self._consistency
-        cov = hessian_covariance(H, sigma2, m, cfg.effective_points)
+        cov = hessian_covariance(H, sigma2, m, cfg.noise)
         if cfg.reference_noise and np.all(np.abs(cov) < 1e2):
             cov = cov + self._reference_term(reference, H, J, seg, q)
-        cov = tangent_covariance(cov, pose[2], cfg.covariance_floor)
+        cov = tangent_covariance(cov, pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 

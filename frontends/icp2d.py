@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
 from .scan2d import ScanPoints, make_scan_points
 from .se2 import rotate_vectors, transform_points, wrap
 
@@ -29,14 +29,7 @@ class ICPConfig(BaseModel):
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    # Residuals of neighbouring beams are not independent (the wall's texture, the
-    # reference's own noise, beam discretization): on the Intel and FR079
-    # ground-truth relations the bare Hessian is 50-300x overconfident, and the
-    # error does not shrink with the beam count. So the Hessian gives the shape
-    # (a corridor stays degenerate) and the match counts as this many
-    # independent residuals (calibrated in tests/test_covariance_realdata.py).
-    effective_points: float | None = Field(4.0, gt=0)
-    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+    noise: MatchNoise = MatchNoise()  # the error does not shrink with the beam count
 
 
 @dataclass(frozen=True)
@@ -102,7 +95,7 @@ class PointToLineICP:
             g = (J * w[:, None]).T @ r
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
-                info = max(1.0, w.sum() / cfg.effective_points) * max(float((w * r * r).sum() / w.sum()), 1e-6)
+                info = cfg.noise.scale(w.sum()) * max(float((w * r * r).sum() / w.sum()), 1e-6)
                 off = pose - start
                 off[2] = wrap(off[2])
                 H = H / info + prior_info
@@ -134,8 +127,8 @@ class PointToLineICP:
             return failed_match(pose, n, self.name, m, it)
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.effective_points),
-                                 pose[2], cfg.covariance_floor)
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise),
+                                 pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 

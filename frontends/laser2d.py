@@ -15,15 +15,18 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from .ccf import CCFConfig, ExtendedCCF
+from .cox import CoxConfig, ExtendedCox
 from .factors import RelativePoseFactor
 from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
-from .matching import MatchResult
+from .matching import IDEAL_SENSOR, MatchResult
 from .scan2d import ScanPoints, make_scan_points
 from .se2 import between, compose, tangent_to_world
 
 
 # The 2D matchers the frontend can use (make_matcher builds them).
-MATCHERS = ("icp",)
+MATCHERS = ("icp", "cox", "ccf")
+MATCHER_CONFIGS = ("icp", "cox", "ccf")  # Laser2DConfig fields with a noise model
 
 
 class Laser2DConfig(BaseModel):
@@ -45,6 +48,8 @@ class Laser2DConfig(BaseModel):
     # (FR079's short relations: 0.058 m with a (0.2, 0.2) prior, 0.022 m without).
     odometry_prior_sigma: tuple[float, float] | None = None
     icp: ICPConfig = ICPConfig()
+    cox: CoxConfig = CoxConfig()
+    ccf: CCFConfig = CCFConfig()
 
     @field_validator("matcher")
     @classmethod
@@ -84,10 +89,22 @@ def odometry_covariance(delta, sigma_per_m: float, sigma_per_rad: float) -> np.n
     return np.diag([st * st, st * st, sr * sr])
 
 
+def ideal_sensor(config: Laser2DConfig) -> Laser2DConfig:
+    """The same config for a simulated range finder: every matcher's noise model says
+    the residuals are independent and there is no systematic error."""
+    return config.model_copy(update={
+        name: getattr(config, name).model_copy(update={"noise": IDEAL_SENSOR})
+        for name in MATCHER_CONFIGS})
+
+
 def make_matcher(name: str, config: "Laser2DConfig"):
     """The 2D matcher ``name`` with its part of the frontend config."""
     if name == "icp":
         return PointToLineICP(config.icp, config.normal_neighbours, config.normal_radius)
+    if name == "cox":
+        return ExtendedCox(config.cox)
+    if name == "ccf":
+        return ExtendedCCF(config.ccf)
     raise ValueError(f"unknown 2D matcher {name!r}; available: {', '.join(MATCHERS)}")
 
 

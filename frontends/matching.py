@@ -17,11 +17,36 @@ from dataclasses import dataclass
 from typing import Any, Protocol, Sequence
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from .se2 import tangent_to_world
 
 # What a match that says nothing reports: metres and radians far beyond any room.
 UNINFORMATIVE = np.diag([1e2, 1e2, 1e1])
+
+
+class MatchNoise(BaseModel):
+    """A range finder's error model, as a match covariance sees it (every matcher has one).
+
+    A real laser's residuals are not independent (a wall's texture, range bias
+    with incidence, the reference's own noise): on ground-truth relations the
+    bare sigma2 H^-1 is 50-300x overconfident, so a match counts as
+    ``effective_points`` independent residuals at most; the Hessian still gives
+    the shape (a corridor stays long). ``floor`` is what no match beats.
+    Calibrated on the Intel and FR079 relations (tests/test_matchers_realdata.py).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    effective_points: float | None = Field(4.0, gt=0, description="None: independent residuals")
+    floor: tuple[float, float, float] = Field((2.5e-5, 2.5e-5, 3e-6), description="x, y (m^2), theta (rad^2)")
+
+    def scale(self, count: float) -> float:
+        """How much wider than the bare sigma2 H^-1 a fit of ``count`` residuals is."""
+        return 1.0 if self.effective_points is None else max(1.0, count / self.effective_points)
+
+
+# A simulated range finder: independent Gaussian range noise and nothing else.
+IDEAL_SENSOR = MatchNoise(effective_points=None, floor=(0.0, 0.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -72,18 +97,12 @@ def tangent_covariance(cov_world: np.ndarray, theta: float, floor) -> np.ndarray
     return 0.5 * (cov + cov.T)
 
 
-def hessian_covariance(H: np.ndarray, sigma2: float, count: float, effective_points: float | None) -> np.ndarray:
-    """World-additive covariance of a least-squares fit: sigma2 H^-1, with correlated residuals.
+def hessian_covariance(H: np.ndarray, sigma2: float, count: float, noise: MatchNoise) -> np.ndarray:
+    """World-additive covariance of a least-squares fit: sigma2 H^-1, widened by the noise model.
 
-    A real laser's residuals are not independent (a wall's texture, range bias
-    with incidence, the reference's own noise): on ground-truth relations the
-    bare sigma2 H^-1 is 50-300x overconfident, so a match counts as
-    ``effective_points`` independent residuals at most: the Hessian gives the
-    shape (a corridor stays long), the scale is calibrated on real relations.
-    None: the residuals are independent (an ideal, simulated range finder).
     An H that cannot be inverted gives the uninformative covariance.
     """
-    scale = 1.0 if effective_points is None else max(1.0, count / effective_points)
+    scale = noise.scale(count)
     try:
         cov = max(sigma2, 1e-8) * np.linalg.inv(H) * scale
     except np.linalg.LinAlgError:

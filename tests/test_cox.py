@@ -3,13 +3,15 @@
 import numpy as np
 import pytest
 
+from frontends.matching import IDEAL_SENSOR
+
 from frontends.cox import CoxConfig, ExtendedCox
 from frontends.scan2d import ranges_to_points
 from frontends.se2 import compose
 from tests.sim2d import box_room, cast, corridor
 
 ANGLES = -np.pi + np.radians(0.5) * np.arange(720)   # 360 deg at 0.5 deg
-HONEST = CoxConfig(effective_points=1e9, covariance_floor=(0.0, 0.0, 0.0))  # the bare statistics
+HONEST = CoxConfig(noise=IDEAL_SENSOR)  # the bare statistics
 REF_POSE = np.array([2.0, 2.0, 0.0])
 TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
 

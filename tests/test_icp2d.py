@@ -1,13 +1,15 @@
 import numpy as np
 import pytest
 
+from frontends.matching import IDEAL_SENSOR
+
 from frontends.icp2d import ICPConfig, PointToLineICP, Reference
 from frontends.scan2d import make_scan_points, ranges_to_points
 from frontends.se2 import between
 from tests.sim2d import box_room, cast, corridor
 
 ANGLES = np.radians(np.arange(-90, 90, 0.5))
-HONEST = ICPConfig(effective_points=1e9, covariance_floor=(0.0, 0.0, 0.0))  # the bare Hessian
+HONEST = ICPConfig(noise=IDEAL_SENSOR)  # the bare Hessian
 
 
 def scan_at(walls, pose, sigma=0.01, seed=0):
