@@ -115,11 +115,13 @@ class ExtendedCox:
         J[:, 0], J[:, 1], J[:, 2] = nx, ny, ny * px - nx * py
         return J, r, seg, np.column_stack([qx, qy])
 
-    def match(self, reference: SegmentModel, points: np.ndarray, guess, prior_covariance=None) -> MatchResult:
+    def match(self, reference: SegmentModel, points: np.ndarray, guess, prior_covariance=None, *,
+              own_lines: Lines | None = None) -> MatchResult:
         """Place beam-ordered points (scan frame) on the reference segments, from guess.
 
         prior_covariance (world-additive) makes the guess a soft prior, as in
         PointToLineICP; the returned covariance is the scan's own, without it.
+        own_lines: the scan's lines when the caller has them already (the combined matcher).
         """
         cfg = self.config
         points = np.asarray(points, float)
@@ -127,7 +129,7 @@ class ExtendedCox:
         pose = np.array(guess, dtype=float)
         if len(reference) < cfg.min_segments or n < cfg.min_points:
             return failed_match(pose, n, self.name)
-        own = extract_lines(points, cfg.lines)
+        own = extract_lines(points, cfg.lines) if own_lines is None else own_lines
         q_local = points[line_filter(points, own)]
         if len(q_local) < cfg.min_points:
             return failed_match(pose, n, self.name)

@@ -32,12 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .matching import MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
-
-try:  # the contract is moving to a MatchNoise model; take whichever this checkout has
-    from .matching import MatchNoise
-except ImportError:  # pragma: no cover
-    MatchNoise = None
+from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
 from .reduce import ReducedScan, reduce_points
 from .scan2d import estimate_normals
 from .se2 import transform_points, wrap
@@ -64,10 +59,7 @@ class IDCConfig(BaseModel):
     covariance_model: Literal["projected", "point"] = "projected"
     normal_neighbours: int = Field(7, ge=3, description="line fit for the covariance's normals")
     normal_radius: float = Field(0.5, gt=0)
-    # Scale of the covariance (see ICPConfig): the Hessian gives the shape, the
-    # match counts as this many independent residuals at most.
-    effective_points: float | None = Field(4.0, gt=0, description="None: independent residuals")
-    covariance_floor: tuple[float, float, float] = (2.5e-5, 2.5e-5, 3e-6)
+    noise: MatchNoise = MatchNoise()
 
 
 @dataclass(frozen=True)
@@ -201,8 +193,7 @@ class ExtendedIDC:
                 H, g, info = _point_equations(rot[ok_cp], e_cp[ok_cp], cfg.huber)
             if prior_info is not None:
                 # In the units of the final covariance, as PointToLineICP does.
-                eff = cfg.effective_points
-                scale = info * (1.0 if eff is None else max(1.0, ok_cp.sum() / eff))
+                scale = info * cfg.noise.scale(ok_cp.sum())
                 off = pose - guess
                 off[2] = wrap(off[2])
                 H, g = H / scale + prior_info, g / scale + prior_info @ off
@@ -281,9 +272,7 @@ class ExtendedIDC:
             wp = _huber(np.sqrt(d2), cfg.huber)
             H, _, _ = _point_equations(rot, np.zeros_like(rot), cfg.huber, wp)
             sigma2 = float((wp * d2).sum() / max(2.0 * wp.sum() - 3.0, 1.0))
-        noise = cfg.effective_points if MatchNoise is None else \
-            MatchNoise(effective_points=cfg.effective_points, floor=cfg.covariance_floor)
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), noise), pose[2], cfg.covariance_floor)
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise), pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose.copy(), cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 

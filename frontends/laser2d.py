@@ -10,14 +10,17 @@ made, the relative-pose factor linking it to the previous one.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .ccf import CCFConfig, ExtendedCCF
+from .combined import CombinedConfig, CombinedMatcher
 from .cox import CoxConfig, ExtendedCox
 from .factors import RelativePoseFactor
+from .idc import ExtendedIDC, IDCConfig
+from .projection import ProjectionConfig, projection_filter_placed
 from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
 from .matching import IDEAL_SENSOR, MatchResult
 from .scan2d import ScanPoints, make_scan_points
@@ -25,8 +28,8 @@ from .se2 import between, compose, tangent_to_world
 
 
 # The 2D matchers the frontend can use (make_matcher builds them).
-MATCHERS = ("icp", "cox", "ccf")
-MATCHER_CONFIGS = ("icp", "cox", "ccf")  # Laser2DConfig fields with a noise model
+MATCHERS = ("icp", "cox", "ccf", "idc", "combined")
+MATCHER_CONFIGS = ("icp", "cox", "ccf", "idc")  # Laser2DConfig fields with a noise model
 
 
 class Laser2DConfig(BaseModel):
@@ -47,9 +50,16 @@ class Laser2DConfig(BaseModel):
     # radian). Off by default: on Intel and FR079 the scans alone match better
     # (FR079's short relations: 0.058 m with a (0.2, 0.2) prior, 0.022 m without).
     odometry_prior_sigma: tuple[float, float] | None = None
+    # Lu's projection filter before matching: drop the scan's points no recent
+    # keyframe could see (behind walls, out of view).
+    projection_filter: bool = False
+    projection_keyframes: int = Field(3, ge=1, description="recent keyframes the projection filter checks")
+    projection: ProjectionConfig = ProjectionConfig()
     icp: ICPConfig = ICPConfig()
     cox: CoxConfig = CoxConfig()
     ccf: CCFConfig = CCFConfig()
+    idc: IDCConfig = IDCConfig()
+    combined: CombinedConfig = CombinedConfig()
 
     @field_validator("matcher")
     @classmethod
@@ -105,6 +115,10 @@ def make_matcher(name: str, config: "Laser2DConfig"):
         return ExtendedCox(config.cox)
     if name == "ccf":
         return ExtendedCCF(config.ccf)
+    if name == "idc":
+        return ExtendedIDC(config.idc)
+    if name == "combined":
+        return CombinedMatcher(ExtendedCox(config.cox), ExtendedIDC(config.idc), config.combined)
     raise ValueError(f"unknown 2D matcher {name!r}; available: {', '.join(MATCHERS)}")
 
 
@@ -138,17 +152,22 @@ class Laser2DFrontend:
 
         motion = between(self._last_odom, odom_pose)
         guess = compose(self._last_local, motion)
+        anchor = self.anchor
         match = None
         if len(points) >= cfg.min_points:
+            # The reference lives in the anchor keyframe's frame (see _add_keyframe).
+            guess_rel = between(anchor.local_pose, guess)
             prior = None
             if cfg.odometry_prior_sigma is not None:
                 # Odometry since the last scan as a soft prior (world-additive covariance).
-                B = tangent_to_world(guess[2])
+                B = tangent_to_world(guess_rel[2])
                 prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
-            match = self.matcher.match(self._reference, points, guess, prior_covariance=prior)
+            used = self._visible(points, guess_rel) if cfg.projection_filter else points
+            match = self.matcher.match(self._reference, used, guess_rel, prior_covariance=prior)
             if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):
                 match = None
-        anchor = self.anchor
+            else:
+                match = replace(match, pose=compose(anchor.local_pose, match.pose))
         if match is not None:
             local = match.pose
             cov = match.covariance
@@ -184,6 +203,18 @@ class Laser2DFrontend:
         kf = Keyframe(self._next_key, stamp, np.asarray(local_pose, float), scan, features)
         self._next_key += 1
         self.keyframes.append(kf)
+        # In the new keyframe's frame: matchers with polar rules (IDC's matching
+        # range) need the origin near the scans, and the numbers stay small.
         self._reference = self.matcher.build_reference(
-            [(k.local_pose, k.features) for k in self.keyframes])
+            [(between(kf.local_pose, k.local_pose), k.features) for k in self.keyframes])
         return kf
+
+    def _visible(self, points: np.ndarray, guess_rel) -> np.ndarray:
+        """The projection filter: the scan's points that the last keyframes could have seen."""
+        cfg = self.config
+        anchor = self.anchor
+        recent = list(self.keyframes)[-cfg.projection_keyframes:]
+        _, keep = projection_filter_placed([(between(anchor.local_pose, k.local_pose), k.scan.points) for k in recent],
+                                           points, guess_rel, cfg.projection)
+        # A view the map has not seen yet (a new room) is matched whole rather than not at all.
+        return points[keep] if keep.sum() >= max(cfg.min_points, len(points) // 2) else points

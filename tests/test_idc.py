@@ -2,14 +2,14 @@ import numpy as np
 import pytest
 
 from frontends.idc import ExtendedIDC, IDCConfig
-from frontends.matching import UNINFORMATIVE
+from frontends.matching import IDEAL_SENSOR, UNINFORMATIVE
 from frontends.reduce import reduce_points
 from frontends.scan2d import ranges_to_points
 from frontends.se2 import compose
 from tests.sim2d import box_room, cast, corridor
 
 ANGLES = -np.pi + np.radians(0.5) * np.arange(720)      # the AMOS benchmark's 360 deg, 0.5 deg laser
-HONEST = IDCConfig(effective_points=1e9, covariance_floor=(0.0, 0.0, 0.0))  # the bare Hessian
+HONEST = IDCConfig(noise=IDEAL_SENSOR)  # the bare Hessian
 TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
 
 
@@ -72,7 +72,7 @@ def test_default_covariance_is_conservative():
     res = m.match(ref, scan_at(walls, compose((2, 2, 0), TRUTH), 0.025, rng), np.zeros(3))
     bare = ExtendedIDC(HONEST).match(ref, scan_at(walls, compose((2, 2, 0), TRUTH), 0.025, rng), np.zeros(3))
     assert np.all(np.diag(res.covariance) > 10 * np.diag(bare.covariance))
-    assert np.all(np.diag(res.covariance) >= np.array(IDCConfig().covariance_floor))
+    assert np.all(np.diag(res.covariance) >= np.array(IDCConfig().noise.floor))
 
 
 def corridor_match(model, bare=True, guess=(0.3, 0.0, 0.0)):
