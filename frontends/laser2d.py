@@ -24,7 +24,7 @@ from .projection import ProjectionConfig, projection_filter_placed
 from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
 from .matching import IDEAL_SENSOR, MatchResult
 from .scan2d import ScanPoints, make_scan_points
-from .se2 import between, compose, tangent_to_world
+from .se2 import between, compose, tangent_error, tangent_to_world, wrap
 
 
 # The 2D matchers the frontend can use (make_matcher builds them).
@@ -169,8 +169,9 @@ class Laser2DFrontend:
             else:
                 match = replace(match, pose=compose(anchor.local_pose, match.pose))
         if match is not None:
-            local = match.pose
-            cov = match.covariance
+            local, cov = match.pose, match.covariance
+            if match.degenerate:
+                local, cov = self._with_odometry(local, cov, guess, anchor)
             self.matched += 1
         else:
             local = guess
@@ -208,6 +209,22 @@ class Laser2DFrontend:
         self._reference = self.matcher.build_reference(
             [(between(kf.local_pose, k.local_pose), k.features) for k in self.keyframes])
         return kf
+
+    def _with_odometry(self, pose, cov, guess, anchor):
+        """A degenerate match (a corridor's length) fused with the odometry guess.
+
+        The scan pins down what it can, odometry the rest: one Kalman update in the
+        scan's tangent, so the factor's covariance stays bounded where the scan says
+        nothing (and the graph stays solvable without a separate odometry factor).
+        """
+        P_odo = odometry_covariance(between(anchor.local_pose, guess), *self.config.odometry_fallback_sigma)
+        info_odo = np.linalg.inv(P_odo)
+        C = np.linalg.inv(np.linalg.inv(cov) + info_odo)
+        step = C @ info_odo @ tangent_error(guess, pose)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        fused = np.array([pose[0] + c * step[0] - s * step[1], pose[1] + s * step[0] + c * step[1],
+                          wrap(pose[2] + step[2])])
+        return fused, 0.5 * (C + C.T)
 
     def _visible(self, points: np.ndarray, guess_rel) -> np.ndarray:
         """The projection filter: the scan's points that the last keyframes could have seen."""

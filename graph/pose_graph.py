@@ -28,8 +28,22 @@ class GraphConfig(BaseModel):
     loop_extra_updates: int = Field(2, ge=0)
 
 
+# Variances a factor may carry: below, a matcher claims more than any laser gives;
+# above, the factor says nothing and would only make the linear system indeterminate.
+VARIANCE_RANGE = (1e-10, 1e4)
+
+
+def bounded_covariance(cov) -> np.ndarray:
+    """cov made symmetric with eigenvalues in VARIANCE_RANGE (NaN: the top of the range)."""
+    cov = np.asarray(cov, float)
+    if not np.all(np.isfinite(cov)):
+        return np.eye(len(cov)) * VARIANCE_RANGE[1]
+    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+    return (vec * np.clip(lam, *VARIANCE_RANGE)) @ vec.T
+
+
 def noise_model(cov: np.ndarray, robust: str | None = None, width: float = 1.0):
-    gauss = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+    gauss = gtsam.noiseModel.Gaussian.Covariance(bounded_covariance(cov))
     if robust is None:
         return gauss
     kernel = (gtsam.noiseModel.mEstimator.Cauchy if robust == "cauchy"

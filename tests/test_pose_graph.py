@@ -54,3 +54,13 @@ def test_non_keyframe_scans_follow_their_keyframe():
     g.add_scan(0.1, 0, [1.0, 0.0, 0.0])
     _, traj = g.trajectory()
     assert np.allclose(traj[1], [1.0, 3.0, np.pi / 2])
+
+
+def test_bounded_covariance_keeps_factors_solvable():
+    from graph.pose_graph import VARIANCE_RANGE, bounded_covariance
+    bad = np.diag([1e12, -1.0, 1e-3])
+    lam = np.linalg.eigvalsh(bounded_covariance(bad))
+    assert lam.min() >= VARIANCE_RANGE[0] * 0.999 and lam.max() <= VARIANCE_RANGE[1] * 1.001
+    assert np.all(np.diag(bounded_covariance(np.full((3, 3), np.nan))) == VARIANCE_RANGE[1])
+    good = np.array([[2e-4, 5e-5, 0], [5e-5, 1e-4, 0], [0, 0, 1e-5]])
+    assert np.allclose(bounded_covariance(good), good)
