@@ -133,6 +133,10 @@ class ExtendedCox:
         q_local = points[line_filter(points, own)]
         if len(q_local) < cfg.min_points:
             return failed_match(pose, n, self.name)
+        # Whether a direction is open is judged at the noise level: the residuals also
+        # hold the misalignment still to be removed (every direction looks open at
+        # first), so the scan's own line-fit noise bounds them.
+        noise2 = max(float(np.sum(own.rms ** 2 * own.count) / max(own.count.sum(), 1)), 1e-8)
         start = pose.copy()
         prior_info = None if prior_covariance is None else np.linalg.inv(np.asarray(prior_covariance, float))
         converged = False
@@ -154,7 +158,9 @@ class ExtendedCox:
                 H = H / info + prior_info
                 g = g / info + prior_info @ off
             try:
-                delta = -self._step(H, g, r, q_local, prior_info is None)
+                # The residuals once aligned, the line fits' noise while still misaligned.
+                level = min(noise2, float(r @ r) / len(r) * self._consistency)
+                delta = -self._step(H, g, level, q_local, prior_info is None)
             except np.linalg.LinAlgError:
                 break
             pose[:2] += delta[:2]
@@ -177,7 +183,7 @@ class ExtendedCox:
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
-    def _step(self, H, g, r, q_local, truncate: bool):
+    def _step(self, H, g, noise2: float, q_local, truncate: bool):
         """Gauss-Newton step, none along directions the scan leaves open (a corridor's length).
 
         There the assignments at the segments' ends decide the step, so the pose
@@ -188,7 +194,8 @@ class ExtendedCox:
         ell = max(float(np.sqrt((q_local ** 2).sum(1).mean())), 1e-3)
         S = np.array([1.0, 1.0, 1.0 / ell])  # heading in metres at the scan's radius
         w, V = np.linalg.eigh(H * S[:, None] * S[None, :])
-        sigma2 = max(float(r @ r) / len(r) * self._consistency, 1e-8)
+        # In the units of the reported covariance, so "open" means what the covariance says.
+        sigma2 = noise2 * self.config.noise.scale(len(q_local))
         inv = np.where(sigma2 / np.maximum(w, 1e-300) < self.config.free_sigma ** 2, 1.0 / np.maximum(w, 1e-300), 0.0)
         return S * (V @ (inv * (V.T @ (S * g))))
 
