@@ -35,15 +35,17 @@ class BatchConfig(BaseModel):
     # A loop stays an inlier while its whitened squared error is below this chi-square quantile.
     inlier_probability: float = Field(0.99, gt=0, lt=1)
     # GNC's mu grows by this factor per step (gtsam's default 1.4); fewer steps, faster, coarser.
-    gnc_mu_step: float = Field(1.4, gt=1)
-    # After a first GNC pass, the residuals of the kept edges measure how wide the file's
-    # covariances are; if their scale (median whitened r^2 / chi-square median) is below this,
-    # a second pass runs with the threshold scaled to it. 0 disables.
+    gnc_mu_step: float = Field(2.0, gt=1)
+    # After a GNC pass, the kept edges' residuals measure how wide the file's covariances are:
+    # if their variance factor is below this, GNC reruns with the threshold scaled by it.
+    # (intel, M3500, city10000, w100: 0.002-0.02, i.e. their covariances are 50-500x too wide.)
+    # 0 disables.
     recalibrate_below: float = Field(0.5, ge=0, le=1)
     recalibrate_passes: int = Field(3, ge=0)
     # LM tolerance inside each GNC step: the weights converge long before the poses do,
     # and the final pass on the kept edges restores full accuracy.
-    gnc_inner_relative_tol: float = Field(1e-4, ge=0)
+    gnc_inner_relative_tol: float = Field(1e-3, ge=0)
+    gnc_inner_max_iterations: int = Field(10, ge=1)
 
 
 @dataclass
@@ -127,7 +129,9 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     kept = weights = None
     if config.robust:
         t1 = time.perf_counter()
-        params = gtsam.GncLMParams(_lm_params(config, config.gnc_inner_relative_tol))
+        inner = _lm_params(config, config.gnc_inner_relative_tol)
+        inner.setMaxIterations(config.gnc_inner_max_iterations)
+        params = gtsam.GncLMParams(inner)
         params.setLossType(gtsam.GncLossType.TLS)
         params.setLambdaStep(config.gnc_mu_step)
         params.setKnownInliers(np.flatnonzero(g.odometry).tolist() + [g.num_edges])   # + the gauge prior
@@ -139,7 +143,7 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
             # The file's covariances can be far wider than the residuals (intel, w100): then a
             # false loop can bend the graph within every edge's threshold. Tighten the
             # threshold to the measured noise and rerun from the weights found, until it holds.
-            scale = _noise_scale(graph, values, w, dof) / total_scale
+            scale = _noise_scale(graph, values, w, g.num_poses, dof) / total_scale
             if scale >= config.recalibrate_below:
                 break
             total_scale *= scale
@@ -168,10 +172,15 @@ def _gnc(graph, values, params, threshold: float, weights: np.ndarray | None = N
     return result, np.asarray(gnc.getWeights(), float)
 
 
-def _noise_scale(graph, values, weights: np.ndarray, dof: int) -> float:
+def _noise_scale(graph, values, weights: np.ndarray, num_poses: int, dof: int) -> float:
+    """The a-posteriori variance factor of the kept edges: sum r^2 / redundancy.
+
+    Unbiased for the edges it sums (a median would not be: odometry edges off the loops have
+    zero residual), and a false loop left in only inflates it, i.e. loosens the threshold."""
     kept = np.flatnonzero(weights[:-1] > 0.5)            # the last factor is the gauge prior
-    r2 = np.fromiter((2 * graph.at(int(n)).error(values) for n in kept), float, len(kept))
-    return float(np.median(r2) / chi2.ppf(0.5, dof)) if len(kept) else 1.0
+    r2 = sum(2 * graph.at(int(n)).error(values) for n in kept)
+    redundancy = dof * (len(kept) - num_poses + 1)
+    return float(r2 / redundancy) if redundancy > 0 else 1.0
 
 
 def aligned_errors(reference: np.ndarray, estimate: np.ndarray) -> np.ndarray:
