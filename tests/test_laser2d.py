@@ -1,10 +1,11 @@
 import numpy as np
+import pytest
 
-from frontends.laser2d import Laser2DConfig, Laser2DFrontend
+from frontends.laser2d import MATCHERS, Laser2DConfig, Laser2DFrontend
 from frontends.loop_closure import LoopVerifier
 from frontends.scan2d import make_scan_points, ranges_to_points
 from frontends.se2 import between, compose
-from tests.sim2d import box_room, cast
+from tests.sim2d import AMOS_ANGLES, box_room, cast, corridor, scan_points
 
 ANGLES = np.radians(np.arange(-90, 90, 1.0))
 WALLS = np.vstack([box_room(12, 8), [[4, 0, 4, 3], [8, 8, 8, 5], [0, 4, 2, 4], [6, 3, 7, 3]]])
@@ -64,3 +65,28 @@ def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
     other = np.array([[x, y] for x in np.linspace(-3, 3, 60) for y in (-1.0, 1.5)])
     bad = v.verify(0, [(np.zeros(3), ref)], 1, make_scan_points(other), truth)
     assert not bad.accepted
+
+
+CORRIDOR_MATCHERS = [pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=(
+    "IDC's point pairs claim the corridor's length (AMOS sec. 4.1, figure 9): the "
+    "combined matcher hands corridors to Cox for that reason"))) if m == "idc" else m for m in MATCHERS]
+
+
+@pytest.mark.parametrize("matcher", CORRIDOR_MATCHERS)
+def test_corridor_drive_follows_odometry_along_and_the_scan_across(matcher):
+    # A corridor with its ends out of range: the scans fix y and heading, only
+    # odometry knows x. Odometry over-reads x by 5 %: the frontend must follow it
+    # along the corridor (the scan has nothing better) with a covariance that
+    # says so, and correct its y drift across.
+    walls = corridor(200.0, 2.0)
+    rng = np.random.default_rng(11)
+    truth = np.array([[0.1 * k, 1.0, 0.0] for k in range(25)])
+    odom = truth * [1.05, 1.0, 1.0] + np.array([[0.0, 0.004 * k, 0.0] for k in range(25)])
+    fe = Laser2DFrontend(Laser2DConfig(matcher=matcher))
+    for k, (p, o) in enumerate(zip(truth, odom)):
+        out = fe.process(scan_points(walls, p, AMOS_ANGLES, 30.0, 0.01, rng), o, float(k))
+        assert np.all(np.isfinite(out.covariance)) and np.all(np.linalg.eigvalsh(out.covariance) > 0)
+    along = out.local_pose[0] - odom[-1][0]
+    across = out.local_pose[1] - odom[0][1]            # the corridor's centre line
+    assert abs(along) < 0.1 * odom[-1][0], f"x {out.local_pose[0]:.3f} vs odometry {odom[-1][0]:.3f}"
+    assert abs(across) < 0.02, f"y drift {across:.3f} not removed"
