@@ -32,7 +32,8 @@ class BatchConfig(BaseModel):
     relative_error_tol: float = Field(1e-6, ge=0)
     absolute_error_tol: float = Field(0.0, ge=0)
     robust: bool = False
-    # A loop stays an inlier while its whitened squared error is below this chi-square quantile.
+    # A loop stays an inlier while its whitened squared error is below this chi-square
+    # quantile (times the measured noise scale, see recalibrate_below).
     inlier_probability: float = Field(0.99, gt=0, lt=1)
     # GNC's mu grows by this factor per step (gtsam's default 1.4); fewer steps, faster, coarser.
     gnc_mu_step: float = Field(2.0, gt=1)
@@ -56,9 +57,10 @@ class BatchResult:
     init: str                       # the initialization that was used
     iterations: int                 # LM iterations of the final pass
     error: float                    # gtsam's error (1/2 sum of squared whitened residuals) at the result
-    seconds: dict = field(default_factory=dict)   # init / optimize / gnc / total
+    seconds: dict = field(default_factory=dict)   # init / gnc / optimize / total
     kept: np.ndarray | None = None  # robust mode: per-edge bool, the edges in the final solution
     gnc_weights: np.ndarray | None = None
+    noise_scale: float | None = None  # robust mode: the factor the GNC threshold was scaled by
 
     def loops_kept(self, g: PoseGraphData) -> np.ndarray:
         """Robust mode: the indices of the loop-closure edges that were kept."""
@@ -121,12 +123,12 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     graph = to_factor_graph(g, info)
     # The prior holds row 0 where the initialization puts it: the identity, except for the file's.
     graph.add(_prior(g, _file_pose(g, 0) if init == "file" else None))
-    k = info.shape[1]
-    diagonal = not np.any(info * (1 - np.eye(k)))
+    dof = info.shape[1]
+    diagonal = not np.any(info * (1 - np.eye(dof)))
     values = initial_values(g, init, graph, diagonal)
     t_init = time.perf_counter() - t0
     seconds = {"init": t_init}
-    kept = weights = None
+    kept = weights = total_scale = None
     if config.robust:
         t1 = time.perf_counter()
         inner = _lm_params(config, config.gnc_inner_relative_tol)
@@ -135,7 +137,6 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
         params.setLossType(gtsam.GncLossType.TLS)
         params.setLambdaStep(config.gnc_mu_step)
         params.setKnownInliers(np.flatnonzero(g.odometry).tolist() + [g.num_edges])   # + the gauge prior
-        dof = info.shape[1]
         threshold = 0.5 * chi2.ppf(config.inlier_probability, dof)   # on gtsam's error, 1/2 r^2
         values, w = _gnc(graph, values, params, threshold)
         total_scale = 1.0
@@ -148,7 +149,6 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
                 break
             total_scale *= scale
             values, w = _gnc(graph, values, params, threshold * total_scale, w)
-        seconds["noise_scale"] = total_scale
         weights = w[: g.num_edges]
         kept = weights > 0.5
         seconds["gnc"] = time.perf_counter() - t1
@@ -160,7 +160,7 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     seconds["optimize"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t0
     R, t = from_values(g, values)
-    return BatchResult(R, t, values, init, lm.iterations(), graph.error(values), seconds, kept, weights)
+    return BatchResult(R, t, values, init, lm.iterations(), graph.error(values), seconds, kept, weights, total_scale)
 
 
 def _gnc(graph, values, params, threshold: float, weights: np.ndarray | None = None):

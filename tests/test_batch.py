@@ -53,7 +53,7 @@ def test_robust_mode_drops_false_loops_and_keeps_true_ones(w100):
     true_loops = ~bad.odometry & ~false
     # w100's unit information is ~600x wider than its residuals: the noise recalibration
     # is what rejects the false loops here (see BatchConfig.recalibrate_below).
-    assert r.seconds["noise_scale"] < 0.01
+    assert r.noise_scale < 0.01
     assert (r.kept & true_loops).sum() >= 0.95 * true_loops.sum()
     assert ate_rmse(ref.translations, r.translations) < 0.05
     np.testing.assert_array_equal(r.loops_kept(bad), np.flatnonzero(r.kept & ~bad.odometry))
