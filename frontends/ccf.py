@@ -47,6 +47,7 @@ class CCFConfig(BaseModel):
     min_points: int = Field(20, ge=3, description="fewer line points (either scan, per direction): no match")
     min_correlation: float = Field(0.2, ge=0, le=1, description="normalized correlation peak below this: no match")
     inlier_distance: float = Field(0.1, gt=0, description="point-to-segment distance counted as inlier (m)")
+    min_inlier_ratio: float = Field(0.45, ge=0, le=1, description="share of the scan's points the pose must explain")
     noise: MatchNoise = MatchNoise()
     lines: LineConfig = LineConfig()
 
@@ -247,7 +248,10 @@ class ExtendedCCF:
         cov = hessian_covariance(np.linalg.inv(cov0), 1.0, used, cfg.noise)
         cov = tangent_covariance(cov, pose[2], cfg.noise.floor)
         inliers, rmse = _residuals(reference.segments, C.points, pose, cfg.inlier_distance)
-        return MatchResult(pose, cov, inliers, n, rmse, 1, True, self.name, single or is_degenerate(cov))
+        # A correlation peak is a pose, not yet a match: it must explain the scan
+        # (on the real logs, ccf's wrong peaks explain under 45 % of it, its right ones more).
+        stands = inliers >= cfg.min_inlier_ratio * n
+        return MatchResult(pose, cov, inliers, n, rmse, 1, bool(stands), self.name, single or is_degenerate(cov))
 
     def _heading_variance(self, ref: Lines, cur: Lines, theta, axes):
         """Variance of the heading as the correlation makes it: per main direction, the difference

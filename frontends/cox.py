@@ -30,10 +30,11 @@ from .se2 import wrap
 class CoxConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     d_max: float = Field(2.0, gt=0, description="assignments farther than this are dropped (m)")
+    min_distance: float = Field(0.25, gt=0, description="final assignment gate, reached by halving from d_max (m)")
     keep_fraction: float = Field(0.8, gt=0, le=1, description="best share of assignments used")
     max_iterations: int = Field(30, ge=1)
-    tolerance_xy: float = Field(1e-5, gt=0)
-    tolerance_theta: float = Field(1e-6, gt=0)
+    tolerance_xy: float = Field(1e-4, gt=0)
+    tolerance_theta: float = Field(2e-5, gt=0)
     min_points: int = Field(20, ge=3, description="fewer used assignments: failed match")
     min_segments: int = Field(2, ge=1, description="fewer reference segments: failed match")
     # As in ICPConfig: neighbouring residuals are correlated on real scans, so the
@@ -83,7 +84,7 @@ class ExtendedCox:
     def build_reference(self, placed) -> SegmentModel:
         return SegmentModel.build(concat_lines([transform_lines(p, f) for p, f in placed]))
 
-    def _system(self, ref: SegmentModel, q_local, pose):
+    def _system(self, ref: SegmentModel, q_local, pose, gate: float):
         """Point-to-line residuals and Jacobian of the kept assignments at pose.
 
         Each point goes to its nearest finite segment (N x M at once); residual and
@@ -102,9 +103,9 @@ class ExtendedCox:
         wy -= t * ref.d[:, 1]
         d2 = wx * wx + wy * wy
         seg = np.argmin(d2, axis=1)
-        dist = np.take_along_axis(d2, seg[:, None], axis=1)[:, 0]
+        dist = d2[np.arange(len(seg)), seg]
         # Within d_max, then the best keep_fraction by distance (the rest are outliers).
-        sel = np.flatnonzero(dist <= self.config.d_max ** 2)
+        sel = np.flatnonzero(dist <= gate * gate)
         k = int(np.ceil(self.config.keep_fraction * len(sel)))
         if 0 < k < len(sel):
             sel = sel[np.argpartition(dist[sel], k - 1)[:k]]
@@ -142,9 +143,12 @@ class ExtendedCox:
         converged = False
         it = 0
         system = None
+        # d_max at first, halved every iteration down to min_distance: assignments
+        # two metres off place a scan roughly, and would hold a wrong pose at the end.
+        gate = cfg.d_max
         while it < cfg.max_iterations:
             it += 1
-            system = self._system(reference, q_local, pose)
+            system = self._system(reference, q_local, pose, gate)
             J, r = system[0], system[1]
             if len(r) < cfg.min_points:
                 break
@@ -163,13 +167,18 @@ class ExtendedCox:
                 delta = -self._step(H, g, level, q_local, prior_info is None)
             except np.linalg.LinAlgError:
                 break
+            # A trust region: no step longer than half the gate, so a few far
+            # assignments cannot throw the pose past the walls that would correct it.
+            delta *= min(1.0, 0.5 * gate / max(float(np.hypot(delta[0], delta[1])), 1e-12))
             pose[:2] += delta[:2]
             pose[2] = wrap(pose[2] + delta[2])
-            if np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta:
+            small = np.hypot(delta[0], delta[1]) < cfg.tolerance_xy and abs(delta[2]) < cfg.tolerance_theta
+            if small and gate <= cfg.min_distance:
                 converged = True
                 break
+            gate = max(cfg.min_distance, gate * 0.5)
         # Converged: the last linearization is at the pose to within the tolerance, reuse it.
-        J, r, seg, q = system if converged else self._system(reference, q_local, pose)
+        J, r, seg, q = system if converged else self._system(reference, q_local, pose, gate)
         m = len(r)
         if m < cfg.min_points:
             return failed_match(pose, n, self.name, m, it)
@@ -184,20 +193,27 @@ class ExtendedCox:
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
     def _step(self, H, g, noise2: float, q_local, truncate: bool):
-        """Gauss-Newton step, none along directions the scan leaves open (a corridor's length).
+        """Gauss-Newton step, none along a translation the scan leaves open (a corridor's length).
 
         There the assignments at the segments' ends decide the step, so the pose
-        would wander with the noise; it stays at the guess and the covariance says so.
+        would wander with the noise; it stays at the guess and the covariance says
+        so. Only translation is held: the heading is what walls measure best.
         """
         if not truncate:
             return np.linalg.solve(H + 1e-12 * np.eye(3), g)
-        ell = max(float(np.sqrt((q_local ** 2).sum(1).mean())), 1e-3)
-        S = np.array([1.0, 1.0, 1.0 / ell])  # heading in metres at the scan's radius
-        w, V = np.linalg.eigh(H * S[:, None] * S[None, :])
+        # Translation information once the heading is solved for (Schur complement).
+        Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
+        lam, vec = np.linalg.eigh(Htt)
         # In the units of the reported covariance, so "open" means what the covariance says.
         sigma2 = noise2 * self.config.noise.scale(len(q_local))
-        inv = np.where(sigma2 / np.maximum(w, 1e-300) < self.config.free_sigma ** 2, 1.0 / np.maximum(w, 1e-300), 0.0)
-        return S * (V @ (inv * (V.T @ (S * g))))
+        open_ = sigma2 / np.maximum(lam, 1e-300) >= self.config.free_sigma ** 2
+        if not open_.any():
+            return np.linalg.solve(H + 1e-12 * np.eye(3), g)
+        # Steps only in the closed translation directions and the heading.
+        cols = [np.array([*vec[:, i], 0.0]) for i in range(2) if not open_[i]] + [np.array([0.0, 0.0, 1.0])]
+        B = np.column_stack(cols)
+        z = np.linalg.solve(B.T @ H @ B + 1e-12 * np.eye(B.shape[1]), B.T @ g)
+        return B @ z
 
     @staticmethod
     def _reference_term(ref: SegmentModel, H, J, seg, q):

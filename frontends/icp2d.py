@@ -29,7 +29,9 @@ class ICPConfig(BaseModel):
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    noise: MatchNoise = MatchNoise()  # the error does not shrink with the beam count
+    # 3.5 effective points: NEES 1.65 on Intel's, 5.97 on FR079's relation pairs
+    # (benchmarks/bench_matchers_real.py); the error does not shrink with the beam count.
+    noise: MatchNoise = MatchNoise(effective_points=3.5)
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,9 @@ class PointToLineICP:
                     converged = True
                     break
                 level += 1
+        # Out of iterations at the finest gate is a match (a point hopping across the
+        # gate keeps the steps from vanishing); not reaching that gate is not.
+        converged = converged or (it >= cfg.max_iterations and level == len(levels) - 1)
         J, r, w, _ = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
         m = len(r)
         if m < cfg.min_inliers:

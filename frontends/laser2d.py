@@ -164,7 +164,8 @@ class Laser2DFrontend:
                 prior = B @ odometry_covariance(motion, *cfg.odometry_prior_sigma) @ B.T
             used = self._visible(points, guess_rel) if cfg.projection_filter else points
             match = self.matcher.match(self._reference, used, guess_rel, prior_covariance=prior)
-            if match.inlier_ratio < cfg.min_inlier_ratio or not np.isfinite(match.rmse):
+            # Degenerate matches are used (fused with odometry below); failed ones are not.
+            if not replace(match, degenerate=False).usable(cfg.min_inlier_ratio):
                 match = None
             else:
                 match = replace(match, pose=compose(anchor.local_pose, match.pose))

@@ -91,9 +91,17 @@ def failed_match(guess, points: int, matcher: str, inliers: int = 0, iterations:
 
 
 def tangent_covariance(cov_world: np.ndarray, theta: float, floor) -> np.ndarray:
-    """World-additive (x, y, theta) covariance at heading theta -> local tangent, plus a floor."""
+    """World-additive (x, y, theta) covariance at heading theta -> local tangent, plus a floor.
+
+    Always a valid covariance: symmetric, eigenvalues clipped at zero before the
+    floor (sums of estimated terms can go slightly negative), non-finite -> uninformative.
+    """
+    if not np.all(np.isfinite(cov_world)):
+        return UNINFORMATIVE.copy()
     B = tangent_to_world(theta).T
-    cov = B @ cov_world @ B.T + np.diag(floor)
+    cov = B @ cov_world @ B.T
+    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+    cov = (vec * np.minimum(np.maximum(lam, 0.0), UNINFORMATIVE[0, 0])) @ vec.T + np.diag(floor)
     return 0.5 * (cov + cov.T)
 
 
