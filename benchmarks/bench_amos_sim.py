@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from frontends.laser2d import MATCHERS, Laser2DConfig, ideal_sensor, make_matcher  # noqa: E402
-from frontends.se2 import compose, wrap  # noqa: E402
+from frontends.se2 import compose, tangent_error  # noqa: E402
 from tests.sim2d import AMOS_TRUTH, amos_pair, corridor, scan_points  # noqa: E402
 
 # Figure 8 of the paper: mean (mm, mm, deg) and sigma (mm, mm, deg); ccf's sigma of 0
@@ -39,26 +39,19 @@ PAPER = {
 }
 
 
-def tangent_error(est, truth) -> np.ndarray:
-    """est - truth in the estimate's tangent (the covariance's frame)."""
-    d = np.asarray(est, float) - truth
-    d[2] = wrap(d[2])
-    c, s = np.cos(est[2]), np.sin(est[2])
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
-
-
 def run_pairs(matcher, pairs, truth, guess=np.zeros(3)):
-    est, nees, ms, degenerate = [], [], [], 0
+    est, nees, ms, degenerate, covs = [], [], [], 0, []
     for ref_pts, cur_pts in pairs:
         reference = matcher.build_reference([(np.zeros(3), matcher.describe(ref_pts))])
         t0 = time.perf_counter()
         m = matcher.match(reference, cur_pts, guess)
         ms.append((time.perf_counter() - t0) * 1e3)
         est.append(m.pose)
+        covs.append(m.covariance)
         degenerate += m.degenerate
         e = tangent_error(m.pose, truth)
         nees.append(float(e @ np.linalg.solve(m.covariance, e)))
-    return np.array(est), np.array(nees), np.array(ms), degenerate, m.covariance
+    return np.array(est), np.array(nees), np.array(ms), degenerate, np.array(covs)
 
 
 def room(names, n_pairs, seed):
@@ -107,10 +100,12 @@ def corridor_experiment(names, n_pairs, seed, png: Path | None):
         matcher = make_matcher(name, ideal_sensor(Laser2DConfig(matcher=name)))
         # Start from the odometry-like guess 0.2 m short along the corridor.
         guess = truth + np.array([-0.2, 0.0, 0.0])
-        est, nees, _, degenerate, cov = run_pairs(matcher, pairs, truth, guess)
-        lam, vec = np.linalg.eigh(cov[:2, :2])
+        est, nees, _, degenerate, covs = run_pairs(matcher, pairs, truth, guess)
+        lam, vec = np.linalg.eigh(covs.mean(axis=0)[:2, :2])
         along = abs(vec[0, 1])  # |x component| of the major axis: 1 = along the corridor
-        out.append(dict(name=name, est=est, cov=cov, along=along, sigma_major=float(np.sqrt(lam[1])),
+        inside = float(np.mean([tangent_error(e, truth)[:2] @ np.linalg.solve(c[:2, :2], tangent_error(e, truth)[:2])
+                                <= 5.99 for e, c in zip(est, covs)]))  # chi2(2) 95 %
+        out.append(dict(name=name, est=est, covs=covs, along=along, inside95=inside, sigma_major=float(np.sqrt(lam[1])),
                         sigma_minor=float(np.sqrt(lam[0])), degenerate=degenerate, n=len(pairs)))
     if png is not None:
         plot_corridor(out, truth, png)
@@ -118,28 +113,35 @@ def corridor_experiment(names, n_pairs, seed, png: Path | None):
 
 
 def plot_corridor(rows, truth, png: Path) -> None:
+    """Per matcher: the errors of its estimates, and the 2-sigma ellipse of its mean
+    covariance drawn around their mean. Honest when the truth (+) lies inside."""
     import matplotlib  # noqa: PLC0415
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 3.4), squeeze=False)
-    t = np.linspace(0, 2 * np.pi, 100)
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.3 * len(rows), 3.6), squeeze=False)
+    t = np.linspace(0, 2 * np.pi, 200)
     for ax, r in zip(axes[0], rows):
-        lam, vec = np.linalg.eigh(r["cov"][:2, :2])
-        # 2-sigma ellipse of the last match's covariance (rotated to the reference frame).
-        th = r["est"][-1, 2]
-        R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-        ell = (R @ vec @ np.diag(2 * np.sqrt(np.maximum(lam, 0))) @ np.vstack([np.cos(t), np.sin(t)]))
-        ax.plot((r["est"][:, 0] - truth[0]) * 100, (r["est"][:, 1] - truth[1]) * 100, ".", ms=2,
-                color="0.5", label="estimates")
-        ax.plot(ell[0] * 100, ell[1] * 100, "r-", label="2-sigma ellipse")
-        ax.set_title(f"{r['name']}" + (" (degenerate)" if r["degenerate"] == r["n"] else ""))
+        err = (r["est"][:, :2] - truth[:2]) * 100                       # cm, corridor along x
+        cov = np.mean(r["covs"], axis=0)[:2, :2] * 1e4                   # cm^2 (heading ~0: frames agree)
+        lam, vec = np.linalg.eigh(cov)
+        ell = vec @ np.diag(2 * np.sqrt(np.maximum(lam, 0))) @ np.vstack([np.cos(t), np.sin(t)])
+        centre = err.mean(axis=0)
+        ax.plot(err[:, 0], err[:, 1], ".", ms=2, color="0.55", label="estimate errors")
+        ax.plot(centre[0] + ell[0], centre[1] + ell[1], "r-", lw=1.2, label="2-sigma of its covariance")
+        ax.plot(0, 0, "k+", ms=10, mew=1.5, label="truth")
+        span = max(np.abs(ell[0]).max(), np.abs(err[:, 0] - centre[0]).max(), abs(centre[0]), 1.0) * 1.3
+        ax.set_xlim(min(centre[0], 0) - span, max(centre[0], 0) + span)
+        ax.set_ylim(-span / 2, span / 2)
+        ax.set_aspect("equal")  # equal scales: an ellipse's direction is what it looks like
+        flagged = f"{r['degenerate']}/{r['n']} flagged degenerate"
+        ax.set_title(f"{r['name']}\n{flagged}", fontsize=9)
         ax.set_xlabel("error along corridor (cm)")
-        ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("error across corridor (cm)")
-    axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Corridor (2 m wide, ends out of range): match covariance vs estimate scatter", fontsize=10)
+    axes[0][0].legend(fontsize=6, loc="lower left")
+    fig.suptitle("AMOS figure 9: two scans in a 2 m hallway (ends out of range), "
+                 f"{rows[0]['n']} noisy pairs, guess 20 cm short along it", fontsize=9)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -171,13 +173,13 @@ def main() -> None:
 
     cor = corridor_experiment(args.matchers, args.corridor_pairs, args.seed, args.png)
     print(f"\nCorridor experiment (figure 9), {args.corridor_pairs} pairs, 2 m hallway, ends out of range\n")
-    print("| matcher | major axis along corridor (|cos|) | sigma major / minor (m) | spread along / across (m) "
-          "| flagged degenerate |")
-    print("|---|---|---|---|---|")
+    print("| matcher | major axis along corridor (|cos|) | mean sigma major / minor (m) | error spread along / across (m) "
+          "| truth inside the 95 % ellipse | flagged degenerate |")
+    print("|---|---|---|---|---|---|")
     for r in cor:
         spread = r["est"][:, :2].std(axis=0, ddof=1)
         print(f"| {r['name']} | {r['along']:.3f} | {r['sigma_major']:.3g} / {r['sigma_minor']:.3g} "
-              f"| {spread[0]:.3g} / {spread[1]:.3g} | {r['degenerate']}/{r['n']} |")
+              f"| {spread[0]:.3g} / {spread[1]:.3g} | {100 * r['inside95']:.0f} % | {r['degenerate']}/{r['n']} |")
 
 
 if __name__ == "__main__":
