@@ -48,7 +48,7 @@ class IDCConfig(BaseModel):
     max_window_points: int = Field(12, ge=1, description="matching-range candidates per point, nearest in bearing")
     max_correspondence: float = Field(1.0, gt=0, description="initial distance gate (m)")
     min_correspondence: float = Field(0.15, gt=0, description="final distance gate (m)")
-    shrink: float = Field(0.5, gt=0, lt=1, description="window and gate factor per iteration")
+    shrink: float = Field(0.35, gt=0, lt=1, description="window and gate factor per iteration")
     huber: float = Field(0.05, gt=0, description="Huber threshold on pair distance (m)")
     polish_xy: float = Field(1e-3, gt=0, description="dual steps below this (at the final window) end the dual phase (m)")
     polish_theta: float = Field(2e-4, gt=0, description="(rad)")
