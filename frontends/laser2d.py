@@ -21,7 +21,7 @@ from .cox import CoxConfig, ExtendedCox
 from .factors import RelativePoseFactor
 from .idc import ExtendedIDC, IDCConfig
 from .projection import ProjectionConfig, projection_filter_placed
-from .icp2d import ICPConfig, PointToLineICP, build_reference  # noqa: F401  (build_reference: loop submaps)
+from .icp2d import ICPConfig, PointToLineICP
 from .matching import IDEAL_SENSOR, MatchResult
 from .scan2d import ScanPoints, make_scan_points
 from .se2 import between, compose, tangent_error, tangent_to_world, wrap

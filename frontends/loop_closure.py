@@ -16,8 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .correlative import CorrelativeConfig, CorrelativeMatcher
 from .factors import RelativePoseFactor
-from .icp2d import ICPConfig, MatchResult, PointToLineICP
-from .laser2d import build_reference
+from .icp2d import ICPConfig, PointToLineICP, build_reference
+from .matching import MatchResult
 from .scan2d import ScanPoints
 from .se2 import between
 

@@ -53,6 +53,12 @@ def scan_points(walls: np.ndarray, pose, angles: np.ndarray, max_range: float, s
     return np.column_stack([r[ok] * np.cos(angles[ok]), r[ok] * np.sin(angles[ok])])
 
 
+def sim_scan(walls: np.ndarray, pose, rng: np.random.Generator, sigma: float = AMOS_SIGMA,
+             angles: np.ndarray = AMOS_ANGLES) -> np.ndarray:
+    """One scan of the paper's simulated range finder (30 m) at pose."""
+    return scan_points(walls, pose, angles, AMOS_MAX_RANGE, sigma, rng)
+
+
 def amos_pair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(reference points, current points) of one noisy scan pair of the paper's room experiment."""
     walls = box_room(10.0, 10.0)

@@ -7,24 +7,14 @@ from frontends.matching import IDEAL_SENSOR
 
 from frontends.cox import CoxConfig, ExtendedCox
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import compose
-from tests.sim2d import box_room, cast, corridor
+from frontends.se2 import compose, tangent_error
+from tests.sim2d import sim_scan as scan
+from tests.sim2d import AMOS_ANGLES, AMOS_REFERENCE, AMOS_TRUTH, box_room, corridor
 
-ANGLES = -np.pi + np.radians(0.5) * np.arange(720)   # 360 deg at 0.5 deg
+ANGLES = AMOS_ANGLES
 HONEST = CoxConfig(noise=IDEAL_SENSOR)  # the bare statistics
-REF_POSE = np.array([2.0, 2.0, 0.0])
-TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
-
-
-def scan(walls, pose, rng, sigma=0.025, angles=ANGLES):
-    r = cast(walls, pose, angles, 30.0, sigma, rng)
-    return ranges_to_points(r, angles[0], angles[1] - angles[0], 0.0, 30.0)
-
-
-def tangent_error(pose, truth):
-    dw = pose - truth
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    return np.array([c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1], dw[2]])
+REF_POSE = AMOS_REFERENCE
+TRUTH = AMOS_TRUTH
 
 
 def amos_runs(matcher, pairs=100, seed=7):

@@ -4,24 +4,16 @@ import pytest
 from frontends.idc import ExtendedIDC, IDCConfig
 from frontends.matching import IDEAL_SENSOR, UNINFORMATIVE
 from frontends.reduce import reduce_points
-from frontends.scan2d import ranges_to_points
-from frontends.se2 import compose
-from tests.sim2d import box_room, cast, corridor
+from frontends.se2 import compose, tangent_error
+from tests.sim2d import AMOS_ANGLES, AMOS_TRUTH, box_room, corridor, sim_scan
 
-ANGLES = -np.pi + np.radians(0.5) * np.arange(720)      # the AMOS benchmark's 360 deg, 0.5 deg laser
+ANGLES = AMOS_ANGLES
 HONEST = IDCConfig(noise=IDEAL_SENSOR)  # the bare Hessian
-TRUTH = np.array([0.282, 0.282, np.radians(4.0)])
+TRUTH = AMOS_TRUTH
 
 
 def scan_at(walls, pose, sigma, rng, angles=ANGLES):
-    r = cast(walls, pose, angles, 30.0, sigma, rng)
-    return ranges_to_points(r, angles[0], angles[1] - angles[0], 0.0, 30.0)
-
-
-def tangent_error(pose, truth):
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    dw = pose - truth
-    return np.array([c * dw[0] + s * dw[1], -s * dw[0] + c * dw[1], dw[2]])
+    return sim_scan(walls, pose, rng, sigma, angles)
 
 
 def test_reduction_merges_clouds_keeps_order_and_gaps():
