@@ -69,3 +69,13 @@ def test_frontend_survives_bad_scans(name, room):
     for i, pts in enumerate([np.zeros((0, 2)), room[0][:5], np.full((50, 2), 3.0), room[1]]):
         out = fe.process(pts, np.array([0.01 * i, 0.0, 0.0]), 0.1 * (i + 1))
         assert np.all(np.isfinite(out.covariance))
+
+
+@pytest.mark.parametrize("name", MATCHERS)
+def test_pipeline_keeps_going_through_bad_scans(name, room):
+    from service.pipeline import PipelineConfig, RobotPipeline
+    pipe = RobotPipeline("r1", PipelineConfig(laser=Laser2DConfig(matcher=name)))
+    bad = [np.zeros((0, 2)), room[0][:4], np.full((60, 2), 29.9), np.random.default_rng(1).uniform(-9, 9, (200, 2))]
+    for k, pts in enumerate([room[0], *bad, room[1]]):
+        out = pipe.add_scan(float(k), pts, (0.02 * k, 0.0, 0.0))
+        assert np.all(np.isfinite(out.pose)) and np.all(np.isfinite(out.covariance))
