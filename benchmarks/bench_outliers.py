@@ -7,6 +7,7 @@ For each graph and rate, graph.g2o.inject_false_loops appends random loops (seed
 that fraction of all loop closures is false; graph.batch.solve(robust=True) runs GNC-TLS with
 the odometry chain as known inliers. The reference is the outlier-free graph solved by the
 same solver without robust mode; ATE = RMS position error after rigid alignment (target <= 5 cm).
+A control column solves the clean graph without the true loops that robust mode dropped.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ def main() -> None:
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
     head = ("graph", "false-loop rate", "true / false loops", "false kept", "true kept", "ATE vs outlier-free (m)",
-            "max error (m)", "robust solve (s)", "ATE <= 5 cm")
+            "max error (m)",
+            "ATE, clean graph minus the dropped true loops (m)", "GNC noise scale", "robust solve (s)", "ATE <= 5 cm")
     rows = []
     for name in args.graphs:
         g = read_g2o(DATA / f"{name}.g2o")
@@ -50,9 +52,13 @@ def main() -> None:
             true_loops = ~bad.odometry & ~false
             ate = ate_rmse(ref.translations, r.translations)
             err = aligned_errors(ref.translations, r.translations)
+            # The clean graph minus the true loops robust mode dropped: how much of the ATE
+            # those drops explain, apart from any false loop kept.
+            same = solve(g.subset(r.kept[: g.num_edges]))
+            ate_same = ate_rmse(ref.translations, same.translations)
             row = (name, f"{rate:.0%}", f"{true_loops.sum():,} / {false.sum():,}",
                    f"{(r.kept & false).sum()} / {false.sum()}", f"{(r.kept & true_loops).sum()} / {true_loops.sum()}",
-                   f"{ate:.4f}", f"{err.max():.4f}", f"{dt:.1f}", "yes" if ate <= TARGET_ATE else "NO")
+                   f"{ate:.4f}", f"{err.max():.4f}", f"{ate_same:.4f}", f"{r.noise_scale:.3g}", f"{dt:.1f}", "yes" if ate <= TARGET_ATE else "NO")
             rows.append(row)
             print("    " + " | ".join(row), file=sys.stderr, flush=True)
     if args.markdown:

@@ -157,6 +157,16 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
     t2 = time.perf_counter()
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(config))
     values = lm.optimize()
+    if config.robust:
+        # GNC's path through the outliers can end in a local minimum of the kept edges (M3500
+        # at 50 %: 25 cm off with every true loop kept); now that they are clean, a chordal
+        # start is safe: keep whichever converges lower.
+        sub = g.subset(kept)
+        lm2 = gtsam.LevenbergMarquardtOptimizer(
+            graph, initial_values(sub, "chordal", graph, diagonal), _lm_params(config))
+        values2 = lm2.optimize()
+        if graph.error(values2) < graph.error(values):
+            lm, values = lm2, values2
     seconds["optimize"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t0
     R, t = from_values(g, values)
