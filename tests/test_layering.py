@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -14,9 +15,9 @@ RULES = {
 
 @pytest.mark.parametrize("package", sorted(RULES))
 def test_package_does_not_import_what_it_must_not(package):
-    modules = {"proto": ["proto"],
-               "frontends": ["frontends.laser2d", "frontends.loop_closure", "frontends.correlative"],
-               "graph": ["graph.pose_graph", "graph.fuser", "graph.loops"]}[package]
+    # Every module of the package, so a new one cannot slip past the rule.
+    root = Path(__file__).resolve().parents[1] / package
+    modules = sorted(f"{package}.{p.stem}" for p in root.glob("*.py") if p.stem != "__init__") or [package]
     code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
             + f"bad = [m for m in {RULES[package]!r} if m in sys.modules]\n"
             + "assert not bad, bad\n")
