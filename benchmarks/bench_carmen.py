@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from report import print_table  # noqa: E402  (benchmarks/report.py, beside this script)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "carmen"
@@ -70,16 +71,7 @@ def main() -> None:
     head = ("log", "matcher", "zenloc trans (m)", "zenloc rot (deg)", "wall / data", "peak RSS (service+replay, pipeline)", "pose query p50/p99",
             "scans acked", "Cartographer trans (m)", "Cartographer rot (deg)", "Cartographer wall / data",
             "odometry alone", "accuracy target met")
-    if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for row in rows:
-            print("| " + " | ".join(row) + " |")
-    else:
-        for row in rows:
-            print()
-            for h, v in zip(head, row):
-                print(f"  {h:26s} {v}")
+    print_table(head, rows, args.markdown)
     if args.realtime_seconds > 0 and args.matchers == [None]:
         # The full runs replay as fast as the service keeps up (the stress case); a robot
         # really publishes at the log's pace, which this measures.

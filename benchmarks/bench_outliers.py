@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from graph.batch import BatchConfig, aligned_errors, ate_rmse, solve  # noqa: E402
 from graph.g2o import inject_false_loops, read_g2o  # noqa: E402
+from report import print_table  # noqa: E402  (benchmarks/report.py, beside this script)
 
 DATA = ROOT.parent / "shared" / "data" / "posegraphs"
 TARGET_ATE = 0.05
@@ -64,15 +65,7 @@ def main() -> None:
     if args.markdown:
         print(f"seed {args.seed}")
         print()
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for row in rows:
-            print("| " + " | ".join(row) + " |")
-    else:
-        for row in rows:
-            print()
-            for h, v in zip(head, row):
-                print(f"  {h:26s} {v}")
+    print_table(head, rows, args.markdown)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from graph.batch import BatchConfig, _lm_params, solve  # noqa: E402
 from graph.g2o import from_values, read_g2o, sesync_objective  # noqa: E402
+from report import print_table  # noqa: E402  (benchmarks/report.py, beside this script)
 
 DATA = ROOT.parent / "shared" / "data" / "posegraphs"
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
@@ -129,16 +130,7 @@ def main() -> None:
     for name in args.names:
         print(f"... {name}", file=sys.stderr, flush=True)
         rows.append(run(name, args.repeat))
-    if args.markdown:
-        print("| " + " | ".join(head) + " |")
-        print("|" + "---|" * len(head))
-        for row in rows:
-            print("| " + " | ".join(row) + " |")
-    else:
-        for row in rows:
-            print()
-            for h, v in zip(head, row):
-                print(f"  {h:32s} {v}")
+    print_table(head, rows, args.markdown, 32)
 
 
 if __name__ == "__main__":

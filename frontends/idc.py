@@ -59,7 +59,9 @@ class IDCConfig(BaseModel):
     covariance_model: Literal["projected", "point"] = "projected"
     normal_neighbours: int = Field(7, ge=3, description="line fit for the covariance's normals")
     normal_radius: float = Field(0.5, gt=0)
-    noise: MatchNoise = MatchNoise()
+    # 5 effective points: NEES 1.56 on Intel's, 3.29 on FR079's relation pairs
+    # (benchmarks/bench_matchers_real.py); 4 left Intel's at 1.31, too cautious.
+    noise: MatchNoise = MatchNoise(effective_points=5.0)
 
 
 @dataclass(frozen=True)

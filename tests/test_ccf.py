@@ -6,7 +6,6 @@ import pytest
 from frontends.matching import IDEAL_SENSOR
 
 from frontends.ccf import CCFConfig, ExtendedCCF
-from frontends.scan2d import ranges_to_points
 from frontends.se2 import compose, tangent_error
 from tests.sim2d import sim_scan as scan
 from tests.sim2d import AMOS_ANGLES, AMOS_REFERENCE, AMOS_TRUTH, box_room, corridor
@@ -69,24 +68,3 @@ def test_corridor_is_degenerate_along_its_axis():
     assert evals[-1] > 1e4 * evals[0]
     assert res.degenerate
     assert abs(res.pose[1] - 0.1) < 0.01 and abs(res.pose[0] - 0.3) < 1e-9
-
-
-@pytest.mark.parametrize("kind", ["max_range", "five", "garbage", "empty_reference"])
-def test_bad_scans_fail_without_exceptions(kind):
-    rng = np.random.default_rng(5)
-    m = ExtendedCCF()
-    good = scan(box_room(10, 10), REF_POSE, rng)
-    ref = m.build_reference([(np.zeros(3), m.describe(good))])
-    if kind == "max_range":
-        pts = ranges_to_points(np.full(720, 30.0), ANGLES[0], ANGLES[1] - ANGLES[0], 0.0, 30.0)
-    elif kind == "five":
-        pts = good[:5]
-    elif kind == "garbage":
-        pts = rng.uniform(-15, 15, (300, 2))
-    else:
-        pts = good
-        ref = m.build_reference([(np.zeros(3), m.describe(np.zeros((0, 2))))])
-    res = m.match(ref, pts, np.array([0.1, 0.2, 0.3]))
-    assert res.degenerate and res.matcher == "ccf"
-    if kind != "garbage":
-        assert not res.converged and np.allclose(res.pose, [0.1, 0.2, 0.3])

@@ -25,8 +25,10 @@ def room():
                          ids=["no-points", "five-points"])
 def test_too_few_points_is_a_flagged_failure(name, points, room):
     m = _matcher(name)
-    r = m.match(_reference(m, room[0]), points, np.zeros(3))
+    guess = np.array([0.1, 0.2, 0.3])
+    r = m.match(_reference(m, room[0]), points, guess)
     assert r.degenerate and not r.usable(0.25)
+    assert np.allclose(r.pose, guess)                         # a failure stays where it was told
     assert np.sqrt(np.linalg.eigvalsh(r.covariance[:2, :2])[-1]) >= 1.0  # metres: says nothing
 
 
