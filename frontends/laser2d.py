@@ -19,10 +19,10 @@ from .ccf import CCFConfig, ExtendedCCF
 from .combined import CombinedConfig, CombinedMatcher
 from .cox import CoxConfig, ExtendedCox
 from .factors import RelativePoseFactor
-from .idc import ExtendedIDC, IDCConfig
-from .projection import ProjectionConfig, projection_filter_placed
 from .icp2d import ICPConfig, PointToLineICP
+from .idc import ExtendedIDC, IDCConfig
 from .matching import IDEAL_SENSOR, MatchResult
+from .projection import ProjectionConfig, projection_filter_placed
 from .scan2d import ScanPoints, make_scan_points
 from .se2 import between, compose, tangent_error, tangent_to_world, wrap
 
@@ -165,7 +165,7 @@ class Laser2DFrontend:
             used = self._visible(points, guess_rel) if cfg.projection_filter else points
             match = self.matcher.match(self._reference, used, guess_rel, prior_covariance=prior)
             # Degenerate matches are used (fused with odometry below); failed ones are not.
-            if not replace(match, degenerate=False).usable(cfg.min_inlier_ratio):
+            if not match.usable(cfg.min_inlier_ratio, degenerate_ok=True):
                 match = None
             else:
                 match = replace(match, pose=compose(anchor.local_pose, match.pose))

@@ -65,9 +65,10 @@ class MatchResult:
     def inlier_ratio(self) -> float:
         return self.inliers / max(self.points, 1)
 
-    def usable(self, min_inlier_ratio: float) -> bool:
-        """Whether the matcher stands by this pose: converged on enough of the scan."""
-        return (self.converged and not self.degenerate and np.isfinite(self.rmse)
+    def usable(self, min_inlier_ratio: float, degenerate_ok: bool = False) -> bool:
+        """Whether the matcher stands by this pose: converged on enough of the scan
+        (and, unless degenerate_ok, pins down every direction)."""
+        return (self.converged and (degenerate_ok or not self.degenerate) and np.isfinite(self.rmse)
                 and self.inlier_ratio >= min_inlier_ratio)
 
 
