@@ -428,12 +428,12 @@ def _load_config(config: Optional[Path], matcher: Optional[str]):
         except ValidationError as exc:
             raise BadInput(f"invalid config {config}: {_first_problem(exc)}") from None
     if matcher is not None:
-        from frontends.laser2d import MATCHERS  # noqa: PLC0415
-        if matcher not in MATCHERS:
-            raise BadInput(f"unknown matcher {matcher!r}; available: {', '.join(MATCHERS)}")
         d = cfg.model_dump()
         d["pipeline"]["laser"]["matcher"] = matcher
-        cfg = ServiceConfig.model_validate(d)
+        try:
+            cfg = ServiceConfig.model_validate(d)
+        except ValidationError as exc:  # the config names the matchers it knows
+            raise BadInput(f"--matcher: {_first_problem(exc)}") from None
     return cfg
 
 

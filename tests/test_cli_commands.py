@@ -181,7 +181,7 @@ def test_python_dash_m_service_is_the_same_cli():
 
 def test_unknown_matcher_is_a_usage_error(tmp_path):
     res = invoke("serve", "--matcher", "bogus")
-    assert res.exit_code == 2 and "unknown matcher 'bogus'" in res.stderr
+    assert res.exit_code == 2 and "unknown 2D matcher 'bogus'" in res.stderr
     cfg = tmp_path / "cfg.json"
     cfg.write_text('{"pipeline": {"laser": {"matcher": "bogus"}}}')
     res = invoke("serve", "--config", cfg)
