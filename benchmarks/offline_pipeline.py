@@ -1,6 +1,6 @@
 """The pipeline without transport, on a CARMEN log: accuracy and time per scan.
 
-    .venv/bin/python benchmarks/offline_pipeline.py intel [--seconds N]
+    .venv/bin/python benchmarks/offline_pipeline.py intel [--seconds N] [--config JSON] [--batch-check]
 Useful to tune matching; the end-to-end benchmark (zenoh path) is bench_carmen.py.
 """
 import argparse
@@ -23,6 +23,8 @@ ap = argparse.ArgumentParser()
 ap.add_argument("log", default="intel", nargs="?")
 ap.add_argument("--seconds", type=float, default=None)
 ap.add_argument("--config", default="{}", help="PipelineConfig overrides as JSON")
+ap.add_argument("--batch-check", action="store_true",
+                help="also optimize the final graph in one batch and print the largest difference to iSAM2's")
 args = ap.parse_args()
 log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
 rel = load_relations(DATA / f"{args.log}.relations")
@@ -59,3 +61,9 @@ for w in worst:
 short = np.flatnonzero(np.abs(rel[:, 1] - rel[:, 0]) < 5.0)
 for w in short[np.argsort(e.trans[short])[::-1][:5]]:
     print(f"    worst short: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
+if args.batch_check:
+    t = time.perf_counter()
+    d = pipe.graph.poses(fresh=True) - pipe.graph.batch_poses()
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    print(f"  iSAM2 vs batch LM over {len(d)} keyframes: largest difference {np.hypot(d[:, 0], d[:, 1]).max() * 1e3:.3f} mm, "
+          f"{np.degrees(np.abs(d[:, 2])).max():.4f} deg (batch {time.perf_counter() - t:.1f} s)")

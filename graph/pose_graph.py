@@ -143,6 +143,18 @@ class PoseGraph2D:
             self._refresh()
         return self._poses
 
+    def batch_poses(self) -> np.ndarray:
+        """The same graph (every factor iSAM2 holds) optimized in one batch by
+        Levenberg-Marquardt from the current estimate: the check that the incremental
+        solution is the global one. Rows as in poses()."""
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-12)
+        params.setAbsoluteErrorTol(1e-12)
+        params.setMaxIterations(100)
+        result = gtsam.LevenbergMarquardtOptimizer(self.isam.getFactorsUnsafe(), self.isam.calculateEstimate(),
+                                                   params).optimize()
+        return gtsam.utilities.extractPose2(result)
+
     def marginal_covariance(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
 

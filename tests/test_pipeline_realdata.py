@@ -75,3 +75,16 @@ def test_a_scan_before_any_odometry_is_not_ready():
         pipe.add_scan(1.0, np.zeros((50, 2)))
     with pytest.raises(NotReady):
         pipe.latest_pose()
+
+
+def test_incremental_graph_is_the_batch_optimum(run_head):
+    # Lu-Milios' global consistency: iSAM2's estimate is the optimum of the whole graph.
+    pipe, _ = run_head
+    inc, batch = pipe.graph.poses(fresh=True), pipe.graph.batch_poses()
+    assert len(inc) == len(batch) > 300 and pipe.graph.loop_closures > 0
+    d = inc - batch
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    print(f"largest difference {np.hypot(d[:, 0], d[:, 1]).max() * 1e3:.3f} mm, "
+          f"{np.degrees(np.abs(d[:, 2])).max():.4f} deg")
+    assert np.hypot(d[:, 0], d[:, 1]).max() < 1e-3
+    assert np.degrees(np.abs(d[:, 2])).max() < 0.01
