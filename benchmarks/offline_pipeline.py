@@ -65,5 +65,5 @@ if args.batch_check:
     t = time.perf_counter()
     d = pipe.graph.poses(fresh=True) - pipe.graph.batch_poses()
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    print(f"  iSAM2 vs batch LM over {len(d)} keyframes: largest difference {np.hypot(d[:, 0], d[:, 1]).max() * 1e3:.3f} mm, "
-          f"{np.degrees(np.abs(d[:, 2])).max():.4f} deg (batch {time.perf_counter() - t:.1f} s)")
+    print(f"  iSAM2 vs batch LM over {len(d)} keyframes (batch {time.perf_counter() - t:.1f} s): largest difference "
+          f"{np.hypot(d[:, 0], d[:, 1]).max() * 1e3:.3f} mm, {np.degrees(np.abs(d[:, 2])).max():.4f} deg")

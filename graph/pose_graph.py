@@ -19,7 +19,10 @@ from frontends.se2 import compose
 
 class GraphConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-    relinearize_threshold: float = Field(0.01, gt=0)
+    # Below this a variable keeps its linearization point. 0.01 left the full Intel
+    # graph 3.3 mm / 0.026 deg from its batch optimum, 0.0002 leaves 0.012 mm / 0.0002 deg
+    # for 8 % more time per scan (benchmarks/offline_pipeline.py intel --batch-check).
+    relinearize_threshold: float = Field(2e-4, gt=0)
     relinearize_skip: int = Field(1, ge=1)
     loop_kernel: str = Field("huber", pattern="^(cauchy|huber)$")
     loop_kernel_width: float = Field(3.0, gt=0, description="in standard deviations")
