@@ -30,7 +30,8 @@ from .se2 import wrap
 class CoxConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     d_max: float = Field(2.0, gt=0, description="assignments farther than this are dropped (m)")
-    min_distance: float = Field(0.25, gt=0, description="final assignment gate, reached by halving from d_max (m)")
+    min_distance: float = Field(0.25, gt=0, description="final assignment gate, reached by shrinking from d_max (m)")
+    gate_shrink: float = Field(0.25, gt=0, lt=1, description="gate factor per iteration")
     keep_fraction: float = Field(0.8, gt=0, le=1, description="best share of assignments used")
     max_iterations: int = Field(30, ge=1)
     tolerance_xy: float = Field(1e-4, gt=0)
@@ -143,7 +144,7 @@ class ExtendedCox:
         converged = False
         it = 0
         system = None
-        # d_max at first, halved every iteration down to min_distance: assignments
+        # d_max at first, shrunk every iteration down to min_distance: assignments
         # two metres off place a scan roughly, and would hold a wrong pose at the end.
         gate = cfg.d_max
         while it < cfg.max_iterations:
@@ -176,7 +177,7 @@ class ExtendedCox:
             if small and gate <= cfg.min_distance:
                 converged = True
                 break
-            gate = max(cfg.min_distance, gate * 0.5)
+            gate = max(cfg.min_distance, gate * cfg.gate_shrink)
         # Converged: the last linearization is at the pose to within the tolerance, reuse it.
         J, r, seg, q = system if converged else self._system(reference, q_local, pose, gate)
         m = len(r)
@@ -203,12 +204,15 @@ class ExtendedCox:
             return np.linalg.solve(H + 1e-12 * np.eye(3), g)
         # Translation information once the heading is solved for (Schur complement).
         Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
-        lam, vec = np.linalg.eigh(Htt)
         # In the units of the reported covariance, so "open" means what the covariance says.
         sigma2 = noise2 * self.config.noise.scale(len(q_local))
-        open_ = sigma2 / np.maximum(lam, 1e-300) >= self.config.free_sigma ** 2
-        if not open_.any():
+        # The weaker eigenvalue in closed form first: most scans have no open direction.
+        half = 0.5 * (Htt[0, 0] + Htt[1, 1])
+        weakest = half - np.hypot(0.5 * (Htt[0, 0] - Htt[1, 1]), Htt[0, 1])
+        if sigma2 / max(weakest, 1e-300) < self.config.free_sigma ** 2:
             return np.linalg.solve(H + 1e-12 * np.eye(3), g)
+        lam, vec = np.linalg.eigh(Htt)
+        open_ = sigma2 / np.maximum(lam, 1e-300) >= self.config.free_sigma ** 2
         # Steps only in the closed translation directions and the heading.
         cols = [np.array([*vec[:, i], 0.0]) for i in range(2) if not open_[i]] + [np.array([0.0, 0.0, 1.0])]
         B = np.column_stack(cols)
