@@ -122,12 +122,18 @@ class _AckTracker:
         self.stray_acks = 0
         self.bad_messages = 0
 
-    def on_ack(self, sample: zenoh.Sample) -> None:
+    def _decode(self, sample: zenoh.Sample, model, what: str):
+        """The sample as ``model``, or None (counted and logged) when it is not one."""
         try:
-            ack = wire.decode(sample.payload.to_bytes(), expected=ScanAck)
+            return wire.decode(sample.payload.to_bytes(), expected=model)
         except ProtoError as exc:
             self.bad_messages += 1
-            log.warning("undecodable ack on %s: %s", sample.key_expr, exc)
+            log.warning("undecodable %s on %s: %s", what, sample.key_expr, exc)
+            return None
+
+    def on_ack(self, sample: zenoh.Sample) -> None:
+        ack = self._decode(sample, ScanAck, "ack")
+        if ack is None:
             return
         with self.cond:
             if self.pending.pop(ack.seq, None) is None:
@@ -137,11 +143,8 @@ class _AckTracker:
             self.cond.notify_all()
 
     def on_error(self, sample: zenoh.Sample) -> None:
-        try:
-            err = wire.decode(sample.payload.to_bytes(), expected=ErrorReply)
-        except ProtoError as exc:
-            self.bad_messages += 1
-            log.warning("undecodable error reply on %s: %s", sample.key_expr, exc)
+        err = self._decode(sample, ErrorReply, "error reply")
+        if err is None:
             return
         with self.cond:
             if len(self.errors) < MAX_ERRORS_KEPT:
