@@ -5,9 +5,12 @@
 
 For each graph and rate, graph.g2o.inject_false_loops appends random loops (seeded) until
 that fraction of all loop closures is false; graph.batch.solve(robust=True) runs GNC-TLS with
-the odometry chain as known inliers. The reference is the outlier-free graph solved by the
-same solver without robust mode; ATE = RMS position error after rigid alignment (target <= 5 cm).
+the odometry chain as known inliers, after the pre-filter (graph.batch.prefilter: loops with a
+pairwise-consistent neighbour build a reference estimate; loops grossly off it never reach GNC;
+GNC decides all the others). The reference is the outlier-free graph solved by the same solver
+without robust mode; ATE = RMS position error after rigid alignment (target <= 5 cm).
 A control column solves the clean graph without the true loops that robust mode dropped.
+--no-prefilter runs GNC on every loop (the previous path; slow on city10000).
 """
 
 from __future__ import annotations
@@ -30,16 +33,29 @@ DATA = ROOT.parent / "shared" / "data" / "posegraphs"
 TARGET_ATE = 0.05
 
 
+def _prefilter_cells(r, false, true_loops) -> tuple[str, str, str]:
+    p = r.prefilter
+    if p is None:
+        return "—", "—", "—"
+    return (f"{(p.supported & true_loops).sum()} / {(p.supported & false).sum()}",
+            f"{(p.passed & false).sum()} / {false.sum()}",
+            f"{(~p.passed & true_loops).sum()} ({p.readmitted})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--graphs", nargs="*", default=["intel", "M3500", "city10000"])
     ap.add_argument("--rates", nargs="*", type=float, default=[0.1, 0.3, 0.5])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--no-prefilter", action="store_true")
     args = ap.parse_args()
+    config = BatchConfig(robust=True, prefilter=not args.no_prefilter)
     head = ("graph", "false-loop rate", "true / false loops", "false kept", "true kept", "ATE vs outlier-free (m)",
             "max error (m)",
-            "ATE, clean graph minus the dropped true loops (m)", "GNC noise scale", "robust solve (s)", "ATE <= 5 cm")
+            "ATE, clean graph minus the dropped true loops (m)", "pre-filter supported true / false",
+            "false loops past the pre-filter (to GNC)", "true loops stopped by it (readmitted)", "GNC noise scale",
+            "robust solve s (pre-filter + GNC + final LM)", "ATE <= 5 cm")
     rows = []
     for name in args.graphs:
         g = read_g2o(DATA / f"{name}.g2o")
@@ -48,7 +64,7 @@ def main() -> None:
             bad, false = inject_false_loops(g, rate, np.random.default_rng(args.seed))
             print(f"... {name} {rate:.0%}: {false.sum()} false loops", file=sys.stderr, flush=True)
             t = time.perf_counter()
-            r = solve(bad, BatchConfig(robust=True))
+            r = solve(bad, config)
             dt = time.perf_counter() - t
             true_loops = ~bad.odometry & ~false
             ate = ate_rmse(ref.translations, r.translations)
@@ -59,7 +75,10 @@ def main() -> None:
             ate_same = ate_rmse(ref.translations, same.translations)
             row = (name, f"{rate:.0%}", f"{true_loops.sum():,} / {false.sum():,}",
                    f"{(r.kept & false).sum()} / {false.sum()}", f"{(r.kept & true_loops).sum()} / {true_loops.sum()}",
-                   f"{ate:.4f}", f"{err.max():.4f}", f"{ate_same:.4f}", f"{r.noise_scale:.3g}", f"{dt:.1f}", "yes" if ate <= TARGET_ATE else "NO")
+                   f"{ate:.4f}", f"{err.max():.4f}", f"{ate_same:.4f}", *_prefilter_cells(r, false, true_loops),
+                   f"{r.noise_scale:.3g}",
+                   f"{dt:.1f} ({r.seconds.get('prefilter', 0):.1f} + {r.seconds['gnc']:.1f} + {r.seconds['optimize']:.1f})",
+                   "yes" if ate <= TARGET_ATE else "NO")
             rows.append(row)
             print("    " + " | ".join(row), file=sys.stderr, flush=True)
     if args.markdown:

@@ -1,7 +1,7 @@
 """Pose-graph benchmark: zenloc's batch solver on g2o files vs SE-Sync's published optima and
 vs a plain gtsam script run in the same process.
 
-    nice -n 10 .venv/bin/python benchmarks/bench_posegraph.py [names...] [--repeat 3] [--markdown]
+    nice -n 10 .venv/bin/python benchmarks/bench_posegraph.py [names...] [--repeat 5] [--markdown]
 
 Objective: SE-Sync's (Rosen et al., IJRR 2019), re-evaluated on each solution by
 graph.g2o.sesync_objective. zenloc solves with weights="sesync" (isotropic weights equal to
@@ -9,8 +9,10 @@ that objective to second order) from its chordal initialization; the "file/odome
 column is the same solver started from the file's vertices (or the odometry chain when the
 file has none).
 
-Time: wall clock from the file path to the optimized poses, best of --repeat, zenloc and
-gtsam alternating. The plain gtsam script: gtsam.readG2o (load2D for TORO .graph), a prior on
+Time: from the file path to the optimized poses, best of --repeat, zenloc and gtsam
+alternating, as process CPU time (the ratio's basis: both sides are single-threaded, gtsam's
+wheel has no TBB and numpy's BLAS is held to one thread here, so CPU time is what a shared
+machine does not inflate) and as wall clock (shown beside it). The plain gtsam script: gtsam.readG2o (load2D for TORO .graph), a prior on
 the first pose, LAGO (2D) / InitializePose3 (3D), then LM with the same parameters; it keeps
 the file's information matrices (LAGO needs diagonal ones: for a file with full matrices the
 script rebuilds the factors with their diagonal, as a gtsam user would).
@@ -19,9 +21,14 @@ script rebuilds the factors with their diagonal, as a gtsam user would).
 from __future__ import annotations
 
 import argparse
+import gc
+import os
 import sys
 import time
 from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")     # before numpy: CPU time = one thread's time
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import gtsam
 import numpy as np
@@ -51,16 +58,26 @@ FILES = {
 CONFIG = BatchConfig(weights="sesync")
 
 
+def _clock() -> tuple[float, float]:
+    return time.process_time(), time.perf_counter()
+
+
+def _since(t: tuple[float, float]) -> tuple[float, float]:
+    """(CPU seconds, wall seconds) since t."""
+    c, w = _clock()
+    return c - t[0], w - t[1]
+
+
 def zenloc(path: Path, config: BatchConfig = CONFIG):
-    t = time.perf_counter()
+    t = _clock()
     g = read_g2o(path)
     r = solve(g, config)
-    return time.perf_counter() - t, g, r
+    return _since(t), g, r
 
 
-def plain_gtsam(path: Path, dim: int) -> tuple[float, gtsam.Values, str]:
-    """The same job written directly against gtsam; returns (seconds, values, init used)."""
-    t = time.perf_counter()
+def plain_gtsam(path: Path, dim: int) -> tuple[tuple[float, float], gtsam.Values, str]:
+    """The same job written directly against gtsam; returns ((CPU s, wall s), values, init used)."""
+    t = _clock()
     if path.suffix == ".graph":
         graph, initial = gtsam.load2D(str(path))
     else:
@@ -83,7 +100,7 @@ def plain_gtsam(path: Path, dim: int) -> tuple[float, gtsam.Values, str]:
             lg.add(graph.at(graph.size() - 1))
             initial, how = gtsam.lago.initialize(lg), "lago (diagonal)"
     values = gtsam.LevenbergMarquardtOptimizer(graph, initial, _lm_params(CONFIG)).optimize()
-    return time.perf_counter() - t, values, how
+    return _since(t), values, how
 
 
 def gap(f: float, name: str) -> str:
@@ -94,17 +111,22 @@ def gap(f: float, name: str) -> str:
 def run(name: str, repeat: int) -> tuple:
     path = FILES[name]
     z_times, g_times = [], []
-    for _ in range(repeat):
-        tz, g, r = zenloc(path)
-        tg, gv, how = plain_gtsam(path, g.dim)
-        z_times.append(tz)
-        g_times.append(tg)
+    for k in range(repeat):
+        for side in ((0, 1) if k % 2 == 0 else (1, 0)):     # alternate which side runs first
+            gc.collect()
+            if side == 0:
+                tz, g, r = zenloc(path)
+                z_times.append(tz)
+            else:
+                tg, gv, how = plain_gtsam(path, g.dim)       # zenloc ran first at k = 0
+                g_times.append(tg)
     fz = sesync_objective(g, r.rotations, r.translations)
     fg = sesync_objective(g, *from_values(g, gv))
     alt = "file" if g.has_initial else "odometry"
     _, _, r2 = zenloc(path, CONFIG.model_copy(update={"init": alt}))
     f2 = sesync_objective(g, r2.rotations, r2.translations)
-    tz, tg = min(z_times), min(g_times)
+    tz, tg = min(c for c, _ in z_times), min(c for c, _ in g_times)
+    wz, wg = min(w for _, w in z_times), min(w for _, w in g_times)
     p = PUBLISHED.get(name)
     obj_ok = None if p is None else abs(fz / p - 1) <= TARGET_GAP
     alt_ok = None if p is None else abs(f2 / p - 1) <= TARGET_GAP
@@ -113,18 +135,19 @@ def run(name: str, repeat: int) -> tuple:
     return (name, f"{g.dim}D", f"{g.num_poses:,} / {g.num_edges:,}", f"{p:.4g}" if p else "—",
             gap(fz, name), f"{alt}: {gap(f2, name)}" + ("" if alt_ok is None or alt_ok else " NO"),
             f"{gap(fg, name)} [{how}]",
-            f"{tz:.3f} (init {r.seconds['init']:.3f}, LM {r.seconds['optimize']:.3f}, {r.iterations} it)",
-            f"{tg:.3f}", f"{tz / tg:.2f}", met, "yes" if time_ok else "NO")
+            f"{tz:.3f} ({r.iterations} LM it)",
+            f"{tg:.3f}", f"{tz / tg:.2f}", f"{wz:.3f} / {wg:.3f} = {wz / wg:.2f}", met, "yes" if time_ok else "NO")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("names", nargs="*", default=list(FILES))
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
     head = ("graph", "dim", "poses / edges", "published f*", "zenloc f (gap)", "zenloc from file/odometry init",
-            "plain gtsam f (gap) [init]", "zenloc s", "plain gtsam s", "time ratio", "objective <= 0.1 %",
+            "plain gtsam f (gap) [init]", "zenloc CPU s", "plain gtsam CPU s", "time ratio (CPU)",
+            "wall s: zenloc / gtsam = ratio", "objective <= 0.1 %",
             "time <= 1.1x")
     rows = []
     for name in args.names:

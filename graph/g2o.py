@@ -8,7 +8,9 @@ are kept as written, in the file's tangent order (translation block first).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, replace
+from itertools import takewhile
 from pathlib import Path
 
 import gtsam
@@ -79,20 +81,121 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
     ], -2)
 
 
+def rot_to_quat(R: np.ndarray) -> np.ndarray:
+    """(…, 3, 3) rotation matrices to unit quaternions (…, 4) as qw qx qy qz (gtsam's order);
+    per matrix from its largest of 1 + trace, 1 + 2 R_kk - trace (Shepperd), so never ill-conditioned."""
+    R = np.asarray(R, float)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([1 + tr, 1 + 2 * m00 - tr, 1 + 2 * m11 - tr, 1 + 2 * m22 - tr], -1)
+    k = cand.argmax(-1)
+    s = np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], -1)[..., 0], 1e-300))   # = 2 |q_k|
+    a, b, c = R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]
+    p, q, r = R[..., 1, 0] + R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 2, 1] + R[..., 1, 2]
+    rows = [np.stack([s * s, a, b, c], -1),          # k = 0: w largest
+            np.stack([a, s * s, p, q], -1),          # k = 1: x largest
+            np.stack([b, p, s * s, r], -1),          # k = 2: y
+            np.stack([c, q, r, s * s], -1)]          # k = 3: z
+    out = np.choose(k[..., None], rows) / (2 * s[..., None])
+    return out * np.where(out[..., :1] < 0, -1.0, 1.0)
+
+
 def yaw(R: np.ndarray) -> np.ndarray:
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 
 # ---------------------------------------------------------------- reading
 
-def _table(lines: list[str], width: int) -> np.ndarray:
-    # One split over the joined lines: ~10x faster than a per-line float() loop.
-    if not lines:
+_TAGS_2D = {"VERTEX_SE2": 4, "VERTEX2": 4, "EDGE_SE2": 11, "EDGE2": 11}
+_TAGS_3D = {"VERTEX_SE3:QUAT": 8, "EDGE_SE3:QUAT": 30}
+
+
+# Lines of these tags are skipped by the fast path (they carry no pose data we read).
+_IGNORED_WIDTHS = {"EQUIV": 2, "FIX": 1}
+
+
+def _tables_by_runs(text: str, widths: dict[str, int]) -> dict[str, np.ndarray] | None:
+    """The fast path of _tables: one split of the whole file, then list slicing (C) per run of
+    lines with the same tag; None when the file is not a few such runs of known tags."""
+    tok = text.split()
+    blocks: dict[str, list] = {t: [] for t in widths}
+    lines = dict.fromkeys([*widths, *_IGNORED_WIDTHS], 0)
+    pos, runs, chunk = 0, 0, 4096
+    while pos < len(tok):
+        tag = tok[pos]
+        w = widths.get(tag, _IGNORED_WIDTHS.get(tag))
+        runs += 1
+        if w is None or runs > 1000:
+            return None
+        step, run = w + 1, 0
+        while True:                        # lines of this tag from pos on, a chunk at a time
+            col = tok[pos + run * step:pos + (run + chunk) * step:step]
+            n = len(col) if col.count(tag) == len(col) else sum(1 for _ in takewhile(tag.__eq__, col))
+            run += n
+            if n < chunk:
+                break
+        block = tok[pos:pos + run * step]
+        if len(block) < run * step:
+            return None
+        if tag in blocks:
+            del block[::step]
+            blocks[tag].append(block)
+        lines[tag] += run
+        pos += run * step
+    # Every tag in the text sits where a line of its width puts it: no line is short or long.
+    if any(text.count(t) != n for t, n in lines.items()):
+        return None
+    return {t: _columns([x for b in blocks[t] for x in b] if len(blocks[t]) > 1 else (blocks[t] or [[]])[0],
+                        widths[t], 2 if t.startswith("EDGE") else 1) for t in widths}
+
+
+def _columns(flat: list[str], width: int, ints: int) -> np.ndarray:
+    """Row-major number strings to a (rows, width) array, column by column.
+
+    The first `ints` columns are vertex ids: integer parsing is ~3x cheaper than float
+    parsing. A column with a few distinct strings (the zeros and constants of information
+    matrices: 9 of 21 columns in sphere2500 and parking-garage, all 6 in city10000) converts
+    each once and looks the rest up. float() on each string is the floor for the rest."""
+    rows = len(flat) // width
+    out = np.empty((rows, width))
+    for c in range(width):
+        col = flat[c::width]
+        if c < ints:
+            try:
+                out[:, c] = np.array(col, dtype=np.int64)
+                continue
+            except (ValueError, OverflowError):
+                pass
+        if len(set(col[:64])) <= 8 and len(distinct := set(col)) <= 64:
+            lookup = {k: float(k) for k in distinct}
+            out[:, c] = np.fromiter(map(lookup.__getitem__, col), float, rows)
+        else:
+            out[:, c] = np.array(col, dtype=float)
+    return out
+
+
+def _table(text: str, tag: str, width: int) -> np.ndarray:
+    """The numbers of every `tag` line as a (lines, width) array (the general path of _tables)."""
+    if tag not in text:
         return np.zeros((0, width))
-    flat = np.array(" ".join(lines).split(), dtype=float)
-    if flat.size != len(lines) * width:
-        raise ValueError(f"expected {width} numbers per line")
-    return flat.reshape(len(lines), width)
+    rows = re.findall(r"^[ \t]*" + re.escape(tag) + r"[ \t]+([^\r\n]*)", text, re.M)
+    if not rows:
+        return np.zeros((0, width))
+    flat = np.array(" ".join(rows).split(), dtype=float)
+    if flat.size != len(rows) * width:
+        raise ValueError(f"{tag}: expected {width} numbers per line")
+    return flat.reshape(len(rows), width)
+
+
+def _tables(text: str, widths: dict[str, int]) -> dict[str, np.ndarray]:
+    """{tag: (lines, width) numbers} for the tags in widths; other lines are ignored.
+
+    float() on each number is the floor (~0.15-0.2 us a number here; gtsam's C++ reader takes
+    about as long per number), so nothing else may cost per number or per line: a file made of
+    runs of known tags is split once and sliced; any other file (comments, unknown tags, many
+    interleaved runs) goes through one regex pass per tag."""
+    fast = _tables_by_runs(text, widths)
+    return fast if fast is not None else {t: _table(text, t, w) for t, w in widths.items()}
 
 
 def _information(vals: np.ndarray, triu: list[tuple[int, int]], k: int) -> np.ndarray:
@@ -109,24 +212,21 @@ def read_g2o(path: str | Path) -> PoseGraphData:
     composed along a spanning tree of the edges from the lowest id.
     """
     path = Path(path)
-    groups: dict[str, list[str]] = {}
-    for line in path.read_text().splitlines():
-        tag, _, rest = line.strip().partition(" ")
-        if tag:
-            groups.setdefault(tag, []).append(rest)
-    se2 = {t: groups.get(t, []) for t in ("VERTEX_SE2", "EDGE_SE2", "VERTEX2", "EDGE2")}
-    se3 = {t: groups.get(t, []) for t in ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT")}
-    if any(se2.values()) and any(se3.values()):
+    text = path.read_text()
+    tables = _tables(text, {**_TAGS_2D, **_TAGS_3D})
+    se2 = {t: tables[t] for t in _TAGS_2D}
+    se3 = {t: tables[t] for t in _TAGS_3D}
+    has2, has3 = any(len(a) for a in se2.values()), any(len(a) for a in se3.values())
+    if has2 and has3:
         raise ValueError(f"{path}: mixes 2D and 3D poses")
-    if any(se3.values()):
-        v = _table(se3["VERTEX_SE3:QUAT"], 8)
-        e = _table(se3["EDGE_SE3:QUAT"], 30)
+    if has3:
+        v, e = se3["VERTEX_SE3:QUAT"], se3["EDGE_SE3:QUAT"]
         dim, vid, vR, vt = 3, v[:, 0], quat_to_rot(v[:, 4:8]), v[:, 1:4]
         ei, ej, eR, et = e[:, 0], e[:, 1], quat_to_rot(e[:, 5:9]), e[:, 2:5]
         info = _information(e[:, 9:], _TRIU_SE3, 6)
-    elif any(se2.values()):
-        v = np.vstack([_table(se2["VERTEX_SE2"], 4), _table(se2["VERTEX2"], 4)])
-        eg, et_ = _table(se2["EDGE_SE2"], 11), _table(se2["EDGE2"], 11)
+    elif has2:
+        v = np.vstack([se2["VERTEX_SE2"], se2["VERTEX2"]])
+        eg, et_ = se2["EDGE_SE2"], se2["EDGE2"]
         e = np.vstack([eg, et_])
         info = np.concatenate([_information(eg[:, 5:], _TRIU_G2O_SE2, 3),
                                _information(et_[:, 5:], _TRIU_TORO, 3)])
@@ -221,78 +321,129 @@ def isotropic_information(g: PoseGraphData) -> np.ndarray:
     return info
 
 
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first, inverse): a[first] are the distinct rows of a (M, n) and a[first][inverse] == a.
+
+    Sorts one random projection of the rows instead of the rows themselves (np.unique(axis=0)
+    is ~50x slower), then checks the grouping exactly; a collision falls back to bytes."""
+    a = np.ascontiguousarray(a, float).reshape(len(a), -1)
+    h = a @ np.random.default_rng(12345).uniform(1, 2, a.shape[1])
+    _, first, inverse = np.unique(h, return_index=True, return_inverse=True)
+    if np.array_equal(a[first][inverse], a):
+        return first, inverse.ravel()
+    seen: dict[bytes, int] = {}
+    inverse = np.array([seen.setdefault(row.tobytes(), n) for n, row in enumerate(a)])
+    first, inverse = np.unique(inverse, return_inverse=True)
+    return first, inverse.ravel()
+
+
 def _noise_models(info: np.ndarray) -> list:
     # Most files use a handful of distinct matrices: one noise model (one Cholesky) each.
-    k = info.shape[1]
-    cache: dict[bytes, object] = {}
-    out = []
-    for m in np.ascontiguousarray(info):
-        key = m.tobytes()
-        model = cache.get(key)
-        if model is None:
-            diag = np.diag(m).copy()
-            model = cache[key] = (gtsam.noiseModel.Diagonal.Precisions(diag) if np.count_nonzero(m) <= k
-                                  else gtsam.noiseModel.Gaussian.Information(m))
-        out.append(model)
-    return out
+    M, k = info.shape[:2]
+    flat = np.ascontiguousarray(info).reshape(M, k * k)
+    off = np.flatnonzero(~np.eye(k, dtype=bool).ravel())
+    if not np.any(flat[:, off]):                          # all diagonal: unique rows of k numbers
+        D = flat[:, ::k + 1]
+        first, inverse = _unique_rows(D)
+        Precisions = gtsam.noiseModel.Diagonal.Precisions
+        models = [Precisions(d) for d in D[first]]
+        return [models[n] for n in inverse.tolist()]
+    first, inverse = _unique_rows(flat)
+    U = info[first]
+    D = np.diagonal(U, axis1=1, axis2=2).copy()
+    diagonal = np.all(U == D[:, :, None] * np.eye(k), axis=(1, 2)).tolist()
+    Precisions, Information = gtsam.noiseModel.Diagonal.Precisions, gtsam.noiseModel.Gaussian.Information
+    models = [Precisions(dm) if isd else Information(m) for dm, isd, m in zip(D, diagonal, U)]
+    return [models[n] for n in inverse.tolist()]
 
 
 def to_values(g: PoseGraphData, rotations=None, translations=None) -> gtsam.Values:
     R = g.rotations if rotations is None else rotations
     t = g.translations if translations is None else translations
     values = gtsam.Values()
+    insert = values.insert
     if g.dim == 2:
-        th = yaw(R)
-        for key, x, y, a in zip(g.ids.tolist(), t[:, 0].tolist(), t[:, 1].tolist(), th.tolist()):
-            values.insert(key, gtsam.Pose2(x, y, a))
+        for key, x, y, a in zip(g.ids.tolist(), t[:, 0].tolist(), t[:, 1].tolist(), yaw(R).tolist()):
+            insert(key, gtsam.Pose2(x, y, a))
     else:
-        for key, Rk, tk in zip(g.ids.tolist(), R, t):
-            values.insert(key, gtsam.Pose3(gtsam.Rot3(Rk), tk))
+        Q, P = gtsam.Rot3.Quaternion, gtsam.Pose3
+        for key, (w, x, y, z), tk in zip(g.ids.tolist(), rot_to_quat(R).tolist(), np.asarray(t, float)):
+            insert(key, P(Q(w, x, y, z), tk))
     return values
 
 
 def from_values(g: PoseGraphData, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     """(rotations, translations) of the graph's vertices, rows as in g."""
+    keys = np.asarray(values.keys(), np.int64)           # sorted, as extractPose2/3 return them
     if g.dim == 2:
         p = gtsam.utilities.extractPose2(values)
-        keys = np.array(sorted(gtsam.utilities.allPose2s(values).keys()), np.int64)
+        if len(p) != len(keys):                          # other kinds of values in there too
+            keys = np.array(sorted(gtsam.utilities.allPose2s(values).keys()), np.int64)
         rows = np.searchsorted(keys, g.ids)
         return rot2(p[rows, 2]), p[rows, :2].copy()
     p = gtsam.utilities.extractPose3(values)
-    keys = np.array(sorted(gtsam.utilities.allPose3s(values).keys()), np.int64)
+    if len(p) != len(keys):
+        keys = np.array(sorted(gtsam.utilities.allPose3s(values).keys()), np.int64)
     rows = np.searchsorted(keys, g.ids)
     return p[rows, :9].reshape(-1, 3, 3), p[rows, 9:].copy()
 
 
 def to_factor_graph(g: PoseGraphData, information: np.ndarray | None = None) -> gtsam.NonlinearFactorGraph:
-    """One BetweenFactor per edge, in edge order (factor index = edge index)."""
+    """One BetweenFactor per edge, in edge order (factor index = edge index).
+
+    The fewest Python-level gtsam calls per edge (2D: Pose2, factor, add; 3D: + Rot3.Quaternion),
+    from plain floats where gtsam takes them: each numpy argument costs a conversion (3D:
+    Rot3.Quaternion(w, x, y, z) is ~3x cheaper than Rot3(matrix)); one noise model per
+    distinct information matrix."""
     info = information_gtsam(g) if information is None else information
     models = _noise_models(info)
     graph = gtsam.NonlinearFactorGraph()
+    add = graph.add
     ki, kj = g.ids[g.i].tolist(), g.ids[g.j].tolist()
     if g.dim == 2:
+        B, P = gtsam.BetweenFactorPose2, gtsam.Pose2
         th = yaw(g.rel_rotations).tolist()
         xs, ys = g.rel_translations[:, 0].tolist(), g.rel_translations[:, 1].tolist()
         for a, b, x, y, t, m in zip(ki, kj, xs, ys, th, models):
-            graph.add(gtsam.BetweenFactorPose2(a, b, gtsam.Pose2(x, y, t), m))
+            add(B(a, b, P(x, y, t), m))
     else:
-        for a, b, Rm, tm, m in zip(ki, kj, g.rel_rotations, g.rel_translations, models):
-            graph.add(gtsam.BetweenFactorPose3(a, b, gtsam.Pose3(gtsam.Rot3(Rm), tm), m))
+        B, P, Q = gtsam.BetweenFactorPose3, gtsam.Pose3, gtsam.Rot3.Quaternion
+        q = rot_to_quat(g.rel_rotations).tolist()
+        for a, b, (w, x, y, z), tm, m in zip(ki, kj, q, np.asarray(g.rel_translations, float), models):
+            add(B(a, b, P(Q(w, x, y, z), tm), m))
     return graph
 
 
 # ---------------------------------------------------------------- SE-Sync objective
 
 def sesync_weights(g: PoseGraphData) -> tuple[np.ndarray, np.ndarray]:
-    """(kappa, tau) per edge, as SE-Sync reads them from the information matrix."""
+    """(kappa, tau) per edge, as SE-Sync's read_g2o_file computes them (SESync_utils.cpp).
+
+    From the diagonal *blocks* of the information matrix, each inverted on its own:
+    tau = d / trace(inv(I_t)), kappa = I_33 in 2D and 3 / (2 trace(inv(I_R))) in 3D, with I_t,
+    I_R the translation and rotation blocks. This is not the marginal covariance
+    inv(I)[t, t]: the two differ when I couples translation and rotation (intel: every edge;
+    the marginal version gives intel's optimum as 49.02 instead of SE-Sync's 52.35)."""
     d = g.dim
-    cov = np.linalg.inv(g.information)
-    tau = d / np.trace(cov[:, :d, :d], axis1=1, axis2=2)
+    info = g.information
+    tau = d / _trace_of_inverse(info[:, :d, :d])
     if d == 2:
-        kappa = g.information[:, 2, 2].copy()
+        kappa = info[:, 2, 2].copy()
     else:
-        kappa = 3.0 / (2.0 * np.trace(cov[:, 3:, 3:], axis1=1, axis2=2))
+        kappa = 3.0 / (2.0 * _trace_of_inverse(info[:, 3:, 3:]))
     return kappa, tau
+
+
+def _trace_of_inverse(A: np.ndarray) -> np.ndarray:
+    """trace(inv(A)) of (M, 2, 2) or (M, 3, 3) symmetric matrices, in closed form: the sum of
+    the principal minors of order n-1 over the determinant (as np.linalg.inv would give it)."""
+    if A.shape[1] == 2:
+        return (A[:, 0, 0] + A[:, 1, 1]) / (A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0])
+    a, b, c = A[:, 0, 0], A[:, 1, 1], A[:, 2, 2]
+    x, y, z = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
+    minors = (b * c - z * z) + (a * c - y * y) + (a * b - x * x)
+    det = a * (b * c - z * z) - x * (x * c - z * y) + y * (x * z - b * y)
+    return minors / det
 
 
 def sesync_objective(g: PoseGraphData, rotations: np.ndarray, translations: np.ndarray) -> float:

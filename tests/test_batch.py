@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from graph.batch import BatchConfig, aligned_errors, ate_rmse, solve
-from graph.g2o import inject_false_loops, read_g2o, rot2, sesync_objective
+from graph.batch import BatchConfig, aligned_errors, ate_rmse, pairwise_support, solve
+from graph.g2o import information_gtsam, inject_false_loops, read_g2o, rot2, sesync_objective
 
 GTSAM_DATA = os.path.join(os.path.dirname(gtsam.__file__), "Data")
 
@@ -43,10 +43,12 @@ def test_3d_grid_reaches_the_same_optimum_from_chordal_and_file(data_dir):
     assert fa < sesync_objective(g, g.rotations, g.translations) / 10
 
 
-def test_robust_mode_drops_false_loops_and_keeps_true_ones(w100):
+@pytest.mark.parametrize("prefilter", [True, False])
+def test_robust_mode_drops_false_loops_and_keeps_true_ones(w100, prefilter):
     ref = solve(w100)
     bad, false = inject_false_loops(w100, 0.3, np.random.default_rng(0))
-    r = solve(bad, BatchConfig(robust=True))
+    r = solve(bad, BatchConfig(robust=True, prefilter=prefilter))
+    assert (r.prefilter is not None) == prefilter
     assert r.init == "odometry"
     assert not (r.kept & false).any()
     assert r.kept[bad.odometry].all()                   # known inliers
@@ -73,8 +75,56 @@ def test_ate_is_invariant_to_a_rigid_motion():
     assert aligned_errors(t, moved).argmax() == 0
 
 
+@pytest.fixture(scope="module")
+def intel_50(data_dir):
+    """intel.g2o, its outlier-free optimum, and the graph with as many false loops as true ones."""
+    g = read_g2o(data_dir / "posegraphs" / "intel.g2o")
+    bad, false = inject_false_loops(g, 0.5, np.random.default_rng(0))
+    return g, solve(g), bad, false
+
+
 @pytest.mark.realdata
-@pytest.mark.parametrize("name, published", [("manhattan", 6.432e3), ("sphere2500", 1.687e3)])
+def test_pairwise_support_finds_true_loops_and_no_false_one(intel_50):
+    _, _, bad, false = intel_50
+    supported, pairs, consistent, scale = pairwise_support(bad, information_gtsam(bad))
+    true_loops = ~bad.odometry & ~false
+    assert not (supported & false).any()
+    assert not (supported & bad.odometry).any()
+    assert (supported & true_loops).sum() >= 0.9 * true_loops.sum()
+    # intel's covariances are far wider than its cycles' errors: the pairs measure it.
+    assert 0 < scale < 0.1 and 0 < consistent <= pairs
+
+
+@pytest.mark.realdata
+def test_prefilter_then_gnc_on_intel_with_half_the_loops_false(intel_50):
+    g, ref, bad, false = intel_50
+    r = solve(bad, BatchConfig(robust=True))
+    true_loops = ~bad.odometry & ~false
+    p = r.prefilter
+    assert p is not None
+    assert (~p.passed & true_loops).sum() == 0           # the gate stops no true loop
+    assert (p.passed & false).sum() < 0.01 * false.sum()  # and nearly every false one
+    assert not (r.kept & false).any()                    # GNC rejects the rest
+    assert (r.kept & true_loops).sum() >= 0.9 * true_loops.sum()
+    assert ate_rmse(ref.translations, r.translations) < 0.05
+    assert r.seconds["total"] < 30
+
+
+@pytest.mark.realdata
+def test_a_loop_the_gate_stopped_comes_back_when_the_solution_agrees(intel_50):
+    # A gate at GNC's own threshold stops true loops too; those the solution agrees with
+    # are re-admitted (and no false loop is).
+    g, ref, bad, false = intel_50
+    r = solve(bad, BatchConfig(robust=True, prefilter_gate=1.0001))
+    true_loops = ~bad.odometry & ~false
+    assert (~r.prefilter.passed & true_loops).sum() > 0
+    assert r.prefilter.readmitted > 0
+    assert not (r.kept & false).any()
+    assert ate_rmse(ref.translations, r.translations) < 0.05
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("name, published", [("manhattan", 6.432e3), ("sphere2500", 1.687e3), ("intel", 5.235e1)])
 def test_reaches_sesync_published_optimum(data_dir, name, published):
     g = read_g2o(data_dir / "posegraphs" / f"{name}.g2o")
     r = solve(g, BatchConfig(weights="sesync"))

@@ -6,8 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from graph.g2o import (PoseGraphData, from_values, inject_false_loops, odometry_chain, read_g2o, rot2,
-                       sesync_objective, sesync_weights, to_factor_graph, to_values)
+from graph.g2o import (PoseGraphData, _unique_rows, from_values, inject_false_loops, odometry_chain, quat_to_rot,
+                       read_g2o, rot2, rot_to_quat, sesync_objective, sesync_weights, to_factor_graph, to_values)
 
 GTSAM_DATA = os.path.join(os.path.dirname(gtsam.__file__), "Data")
 
@@ -106,3 +106,70 @@ def test_shared_posegraphs_read(data_dir):
     assert (g.num_poses, g.num_edges) == (10000, 20687)
     m = read_g2o(data_dir / "posegraphs" / "manhattan.g2o")     # edges only
     assert not m.has_initial and m.num_poses == 3500
+
+
+def test_sesync_weights_invert_the_information_blocks_not_the_whole_matrix(tmp_path):
+    # SE-Sync (read_g2o_file in SESync_utils.cpp): tau = 2 / trace(inv(I_t)) with I_t the
+    # translation block of the information matrix; a coupled matrix (every intel edge) must not
+    # be inverted whole (its marginal covariance is wider: intel's optimum came out 6 % low).
+    p = tmp_path / "coupled.g2o"
+    p.write_text("EDGE_SE2 0 1 1 0 0 100 10 120 50 -50 400\n")
+    g = read_g2o(p)
+    kappa, tau = sesync_weights(g)
+    I_t = np.array([[100.0, 10.0], [10.0, 50.0]])
+    assert tau[0] == pytest.approx(2 / np.trace(np.linalg.inv(I_t)), rel=1e-12)
+    assert kappa[0] == 400
+    marginal = 2 / np.trace(np.linalg.inv(g.information[0])[:2, :2])
+    assert tau[0] > 1.5 * marginal
+
+
+def test_sesync_weights_3d_blocks(tmp_path):
+    info = np.diag([4.0, 5, 6, 70, 80, 90])
+    info[0, 1] = info[1, 0] = 1.0
+    info[3, 5] = info[5, 3] = 7.0
+    info[0, 4] = info[4, 0] = 3.0                    # couples translation and rotation
+    triu = " ".join(str(info[r, c]) for r in range(6) for c in range(r, 6))
+    p = tmp_path / "e3.g2o"
+    p.write_text(f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {triu}\n")
+    kappa, tau = sesync_weights(read_g2o(p))
+    assert tau[0] == pytest.approx(3 / np.trace(np.linalg.inv(info[:3, :3])), rel=1e-12)
+    assert kappa[0] == pytest.approx(3 / (2 * np.trace(np.linalg.inv(info[3:, 3:]))), rel=1e-12)
+
+
+def test_the_fast_reader_and_the_general_one_agree(tmp_path):
+    # A comment and an unknown tag send a file down the general (regex) path.
+    path = os.path.join(GTSAM_DATA, "Klaus3.g2o")
+    fast = read_g2o(path)
+    lines = open(path).read().splitlines()
+    odd = tmp_path / "odd.g2o"
+    odd.write_text("# a comment\n" + "\n".join(lines[:3] + ["FOO 1 2 3"] + lines[3:]) + "\n")
+    slow = read_g2o(odd)
+    for field in ("ids", "i", "j", "rotations", "translations", "rel_rotations", "rel_translations", "information"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+
+
+def test_a_line_of_the_wrong_length_is_an_error(tmp_path):
+    p = tmp_path / "short.g2o"
+    p.write_text(SQUARE.replace("EDGE_SE2 2 3 1 0 1.5707963267948966 100 0 0 100 0 400",
+                                "EDGE_SE2 2 3 1 0 1.5707963267948966 100 0 0 100 0"))
+    with pytest.raises(ValueError):
+        read_g2o(p)
+
+
+def test_unique_rows_groups_exactly():
+    rng = np.random.default_rng(4)
+    base = rng.normal(size=(5, 9))
+    a = base[rng.integers(0, 5, 200)]
+    a[7, 3] += 1e-13                                 # a near-duplicate is its own row
+    first, inverse = _unique_rows(a)
+    np.testing.assert_array_equal(a[first][inverse], a)
+    assert len(first) == 6
+
+
+def test_rot_to_quat_inverts_quat_to_rot_also_at_half_turns():
+    rng = np.random.default_rng(5)
+    R = quat_to_rot(rng.normal(size=(500, 4)))
+    R[:4] = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    q = rot_to_quat(R)                               # qw qx qy qz
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1, atol=1e-15)
+    np.testing.assert_allclose(quat_to_rot(q[:, [1, 2, 3, 0]]), R, atol=1e-14)
