@@ -4,18 +4,25 @@ vs a plain gtsam script run in the same process.
     nice -n 10 .venv/bin/python benchmarks/bench_posegraph.py [names...] [--repeat 5] [--markdown]
 
 Objective: SE-Sync's (Rosen et al., IJRR 2019), re-evaluated on each solution by
-graph.g2o.sesync_objective. zenloc solves with weights="sesync" (isotropic weights equal to
-that objective to second order) from its chordal initialization; the "file/odometry init"
-column is the same solver started from the file's vertices (or the odometry chain when the
-file has none).
+graph.g2o.sesync_objective, with kappa and tau from the diagonal blocks of each information
+matrix as SE-Sync's reader computes them (not from the marginal covariance: on intel, whose
+matrices couple translation and rotation, that gave 49.02 instead of 52.35). zenloc solves
+with weights="sesync" (isotropic weights equal to that objective to second order) from its
+chordal initialization; the "file/odometry init" column is the same solver started from the
+file's vertices (or the odometry chain when the file has none).
 
 Time: from the file path to the optimized poses, best of --repeat, zenloc and gtsam
-alternating, as process CPU time (the ratio's basis: both sides are single-threaded, gtsam's
-wheel has no TBB and numpy's BLAS is held to one thread here, so CPU time is what a shared
-machine does not inflate) and as wall clock (shown beside it). The plain gtsam script: gtsam.readG2o (load2D for TORO .graph), a prior on
-the first pose, LAGO (2D) / InitializePose3 (3D), then LM with the same parameters; it keeps
-the file's information matrices (LAGO needs diagonal ones: for a file with full matrices the
-script rebuilds the factors with their diagonal, as a gtsam user would).
+alternating (which side goes first alternates too), as process CPU time: the ratio's basis,
+since both sides are single-threaded (gtsam's wheel has no TBB; numpy's BLAS is held to one
+thread here) and CPU time is what a shared machine inflates least. Wall clock is shown beside
+it. The plain gtsam script: gtsam.readG2o (load2D for TORO .graph), a prior on the first
+pose, LAGO (2D) / InitializePose3 (3D), then LM with the same parameters; it keeps the file's
+information matrices (LAGO needs diagonal ones: for a file with full matrices the script
+rebuilds the factors with their diagonal, as a gtsam user would, in Python: that is why
+zenloc is faster on intel, manhattan, MIT, FR079, kitti_00). Both sides run the same C++
+initialization and LM (same iteration counts); the difference is reading and building the
+factor graph, C++ on gtsam's side, Python + numpy on zenloc's (graph.g2o.read_g2o,
+to_factor_graph).
 """
 
 from __future__ import annotations

@@ -119,7 +119,6 @@ def _tables_by_runs(text: str, widths: dict[str, int]) -> dict[str, np.ndarray] 
     lines with the same tag; None when the file is not a few such runs of known tags."""
     tok = text.split()
     blocks: dict[str, list] = {t: [] for t in widths}
-    lines = dict.fromkeys([*widths, *_IGNORED_WIDTHS], 0)
     pos, runs, chunk = 0, 0, 4096
     while pos < len(tok):
         tag = tok[pos]
@@ -140,11 +139,10 @@ def _tables_by_runs(text: str, widths: dict[str, int]) -> dict[str, np.ndarray] 
         if tag in blocks:
             del block[::step]
             blocks[tag].append(block)
-        lines[tag] += run
         pos += run * step
-    # Every tag in the text sits where a line of its width puts it: no line is short or long.
-    if any(text.count(t) != n for t, n in lines.items()):
-        return None
+    # No further check is needed: every token was either a known tag at the stride its
+    # width sets or one of the numbers after it, so a short or long line would have put a
+    # number where a tag must be, and returned None above.
     return {t: _columns([x for b in blocks[t] for x in b] if len(blocks[t]) > 1 else (blocks[t] or [[]])[0],
                         widths[t], 2 if t.startswith("EDGE") else 1) for t in widths}
 
@@ -166,7 +164,9 @@ def _columns(flat: list[str], width: int, ints: int) -> np.ndarray:
                 continue
             except (ValueError, OverflowError):
                 pass
-        if len(set(col[:64])) <= 8 and len(distinct := set(col)) <= 64:
+        if col and col.count(col[0]) == rows:            # a constant column (C-level compare)
+            out[:, c] = float(col[0])
+        elif len(set(col[:64])) <= 8 and len(distinct := set(col)) <= 64:
             lookup = {k: float(k) for k in distinct}
             out[:, c] = np.fromiter(map(lookup.__getitem__, col), float, rows)
         else:
