@@ -75,7 +75,9 @@ class RelocalizerConfig(BaseModel):
     min_inlier_ratio: float = Field(0.7, ge=0, le=1)
     max_rmse: float = Field(0.06, gt=0, description="point-to-line rmse of an accepted pose (m)")
     max_sigma: float = Field(0.05, gt=0, description="largest position sigma of an accepted pose (m)")
-    covariance_inflation: float = Field(4.0, ge=1.0, description="returned covariance / match covariance "
+    # Intel, 97 correct whole-map answers vs the pipeline's poses: mean NEES 2.1 with 1, 0.52
+    # with 4; 2 leaves room for the map's own error between passes, which that test cannot see.
+    covariance_inflation: float = Field(2.0, ge=1.0, description="returned covariance / match covariance "
                                         "(the map's own error is not in the match's)")
     fit_sigma: float = Field(0.05, gt=0, description="likelihood width of the refined score (m)")
     see_through_stop: float = Field(0.3, ge=0, description="a beam's last stretch before its return is not "
