@@ -64,6 +64,9 @@ class BatchConfig(BaseModel):
     # A pair is consistent when its cycle's Mahalanobis distance (scaled by the pairs' median)
     # is below this chi-square quantile.
     prefilter_pair_probability: float = Field(0.999, gt=0, lt=1)
+    # At the reference, unsupported true loops sat at most ~100x GNC's threshold (M3500) and
+    # false loops at >= ~90x (city10000 at 50 %): GNC decides that overlap; 1000 leaves the
+    # true side a factor 10 and still stops all but a handful of false loops.
     prefilter_gate: float = Field(1000.0, gt=1)
 
 
@@ -198,7 +201,7 @@ def pairwise_support(g: PoseGraphData, info: np.ndarray, window: int = 10,
     odometry segments (the segments' world-frame covariances are prefix sums along the
     dead-reckoning chain), scaled by the median over all pairs, since the files' covariances
     are 50-500x too wide. Random false loops have no neighbours, or disagree with them; true
-    loops come in runs (intel, M3500, city10000: 91-98 % of them are supported).
+    loops come in runs (intel, M3500, city10000: 95, 90, 98 % of them are supported).
 
     Returns (per-edge supported mask, pairs tested, consistent pairs, pair scale).
     """
