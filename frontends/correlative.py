@@ -67,6 +67,14 @@ class CorrelativeMatcher:
         return CorrelativeResult(*_search(grid, _subsample(points, c.coarse_points), np.asarray(guess, float),
                                           c.window_xy, c.window_theta, c.coarse_step_theta))
 
+    def match_wide(self, grid: LikelihoodGrid, points: np.ndarray, guess, window_xy: float,
+                   window_theta: float) -> CorrelativeResult:
+        """The same search over a larger window (a global search after large drift), by
+        branch and bound: the exhaustive search's answer at a fraction of its cost."""
+        c = self.config
+        return CorrelativeResult(*search_wide(grid, _subsample(points, c.coarse_points), np.asarray(guess, float),
+                                              window_xy, window_theta, c.coarse_step_theta))
+
 
 def _subsample(points: np.ndarray, n: int) -> np.ndarray:
     if len(points) <= n:
@@ -92,3 +100,89 @@ def _search(grid: LikelihoodGrid, points: np.ndarray, guess: np.ndarray, window_
     a, ix, iy = np.unravel_index(np.argmax(scores), scores.shape)
     pose = np.array([guess[0] + offs[ix] * grid.resolution, guess[1] + offs[iy] * grid.resolution, thetas[a]])
     return pose, float(scores[a, ix, iy])
+
+
+# -- the wide search: branch and bound over a multi-resolution grid (Olson 2009) -----------------
+@dataclass(frozen=True)
+class GridPyramid:
+    """Level l holds, per cell, the best likelihood of the 2^l x 2^l cells from it up and
+    right: a bound on the score of every translation in a block of the search."""
+
+    grid: LikelihoodGrid
+    levels: tuple   # level 0 is grid.table
+
+    @classmethod
+    def build(cls, grid: LikelihoodGrid, depth: int) -> "GridPyramid":
+        levels = [grid.table]
+        for lvl in range(depth):
+            t, s = levels[-1], 1 << lvl
+            up = np.zeros_like(t)
+            up[:-s, :] = t[s:, :]
+            m = np.maximum(t, up)
+            right = np.zeros_like(m)
+            right[:, :-s] = m[:, s:]
+            levels.append(np.maximum(m, right))
+        return cls(grid, tuple(levels))
+
+
+def search_wide(grid: LikelihoodGrid, points: np.ndarray, guess, window_xy: float, window_theta: float,
+                step_theta: float, depth: int = 4) -> tuple[np.ndarray, float]:
+    """The exhaustive search's answer (the best pose of the window on the grid) by branch
+    and bound: blocks of 2^depth cells are scored by the pyramid's bound, and only those
+    whose bound beats the best full-resolution score found so far are split. A window of
+    +-4 m and +-45 deg costs a few per cent of the exhaustive search."""
+    guess = np.asarray(guess, float)
+    pyr = GridPyramid.build(grid, depth)
+    thetas = guess[2] + np.arange(-window_theta, window_theta + 1e-9, step_theta)
+    cos, sin = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+    rx = np.floor((cos * points[:, 0] - sin * points[:, 1] + guess[0] - grid.origin[0]) / grid.resolution)
+    ry = np.floor((sin * points[:, 0] + cos * points[:, 1] + guess[1] - grid.origin[1]) / grid.resolution)
+    rx, ry = rx.astype(np.int64), ry.astype(np.int64)          # (A, n) cells at zero offset
+    steps = int(np.ceil(window_xy / grid.resolution))
+    h, w = grid.table.shape
+    top = 1 << depth
+    starts = np.arange(-steps, steps + 1, top)
+    a, ox, oy = np.meshgrid(np.arange(len(thetas)), starts, starts, indexing="ij")
+    cand = np.stack([a.ravel(), ox.ravel(), oy.ravel()], axis=1)
+
+    def score(level: int, c: np.ndarray) -> np.ndarray:
+        table = pyr.levels[level]
+        out = np.empty(len(c), np.float32)
+        for lo in range(0, len(c), 4096):   # bounded memory: 4096 candidates x n points at a time
+            cc = c[lo:lo + 4096]
+            cx = np.clip(rx[cc[:, 0]] + cc[:, 1:2], 0, w - 1)
+            cy = np.clip(ry[cc[:, 0]] + cc[:, 2:3], 0, h - 1)
+            out[lo:lo + 4096] = table[cy, cx].mean(axis=1)
+        return out
+
+    def children(c: np.ndarray, size: int) -> np.ndarray:
+        half = size // 2
+        kids = [c + [0, dx, dy] for dx in (0, half) for dy in (0, half)]
+        kids = np.concatenate(kids)
+        return kids[(kids[:, 1] <= steps) & (kids[:, 2] <= steps)]
+
+    bounds = score(depth, cand)
+    # A first answer by greedy descent from the best block: every block whose bound is
+    # below it can be dropped unopened.
+    best_c, best_s = None, -1.0
+    c = cand[[int(np.argmax(bounds))]]
+    for level in range(depth - 1, -1, -1):
+        kids = children(c, 1 << (level + 1))
+        s = score(level, kids)
+        c = kids[[int(np.argmax(s))]]
+        if level == 0:
+            best_c, best_s = c[0], float(s.max())
+    live, live_b = cand, bounds
+    for level in range(depth - 1, -1, -1):
+        keep = live_b > best_s
+        if not keep.any():
+            break
+        live = children(live[keep], 1 << (level + 1))
+        live_b = score(level, live)
+        if level == 0 and len(live):
+            i = int(np.argmax(live_b))
+            if live_b[i] > best_s:
+                best_c, best_s = live[i], float(live_b[i])
+    pose = np.array([guess[0] + best_c[1] * grid.resolution, guess[1] + best_c[2] * grid.resolution,
+                     thetas[best_c[0]]])
+    return pose, best_s

@@ -16,10 +16,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .correlative import CorrelativeConfig, CorrelativeMatcher
 from .factors import RelativePoseFactor
-from .icp2d import ICPConfig, PointToLineICP, build_reference
+from .icp2d import ICPConfig, PointToLineICP, Reference, build_reference
 from .matching import MatchResult
 from .scan2d import ScanPoints
-from .se2 import between
+from .se2 import between, wrap
 
 
 class LoopConfig(BaseModel):
@@ -33,6 +33,9 @@ class LoopConfig(BaseModel):
     max_sigma: float = Field(0.025, gt=0, description="largest position sigma of an accepted match (m)")
     correlative: CorrelativeConfig = CorrelativeConfig()
     icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.08)
+    # A global search (window wider than correlative's) finds look-alikes more easily: it
+    # needs a better score.
+    wide_min_score: float = Field(0.6, ge=0, le=1, description="correlative score needed by a wide search")
 
 
 @dataclass(frozen=True)
@@ -51,8 +54,14 @@ class LoopVerifier:
         self.correlative = CorrelativeMatcher(self.config.correlative)
 
     def verify(self, key_j: int, submap: list[tuple[np.ndarray, ScanPoints]], key_k: int,
-               scan_k: ScanPoints, guess, search: bool = True) -> LoopVerdict:
-        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j."""
+               scan_k: ScanPoints, guess, search: bool = True,
+               window: tuple[float, float] | None = None) -> LoopVerdict:
+        """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j.
+
+        window (m, rad): a global search, for a guess the graph is unsure of (large
+        drift): when ICP from the guess fails, branch and bound over that window instead
+        of the correlative default.
+        """
         cfg = self.config
         reference = build_reference(submap)
         guess = np.asarray(guess, float)
@@ -63,10 +72,14 @@ class LoopVerifier:
         score = float("nan")
         used_search = False
         if problem is not None and search:
-            found = self.correlative.match(self.correlative.grid(reference.points), scan_k.points, guess)
+            grid = self.correlative.grid(reference.points)
+            if window is None:
+                found, need = self.correlative.match(grid, scan_k.points, guess), cfg.min_score
+            else:
+                found, need = self.correlative.match_wide(grid, scan_k.points, guess, *window), cfg.wide_min_score
             score = found.score
-            if score < cfg.min_score:
-                return LoopVerdict(False, f"correlative score {score:.2f} < {cfg.min_score}", None, None, score)
+            if score < need:
+                return LoopVerdict(False, f"correlative score {score:.2f} < {need}", None, None, score)
             match = self.icp.match(reference, scan_k.points, found.pose)
             problem = self._problem(match)
             used_search = True
@@ -76,7 +89,9 @@ class LoopVerifier:
         # graph's own error, so a loop weighs less than a link of the local chain.
         factor = RelativePoseFactor(key_j, key_k, match.pose, match.covariance * cfg.covariance_inflation,
                                     "loop", robust=True,
-                                    source="correlative+icp" if used_search else "icp")
+                                    source=("wide+icp" if window is not None else "correlative+icp")
+                                    if used_search else "icp")
+        # (a wide search's loop that ICP alone found is an "icp" loop)
         return LoopVerdict(True, "ok", factor, match, score)
 
 
@@ -98,3 +113,84 @@ class LoopVerifier:
 def relative_submap(center_pose, neighbours: list[tuple[np.ndarray, ScanPoints]]):
     """Express (world pose, scan) pairs relative to center_pose."""
     return [(between(center_pose, p), s) for p, s in neighbours]
+
+
+# -- Lu-Milios: every pair of overlapping keyframes is a measurement ---------------------------------
+class NeighbourConfig(BaseModel):
+    """Lu and Milios (1997) relate every pair of scans that overlap, not only consecutive
+    ones: a new keyframe is matched against the earlier keyframes near its estimated pose
+    (not its anchor: the local chain links it already), each verified match a factor."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    enabled: bool = True
+    radius: float = Field(1.5, gt=0, description="m between keyframe poses for their scans to overlap")
+    max_angle: float = Field(np.radians(60.0), gt=0, description="rad between their headings")
+    max_neighbours: int = Field(3, ge=1)
+    # The last local_map_keyframes (15) are tied to the new scan already, through the
+    # scan-to-map match of the frontend; a pairwise factor to them counts the same scan
+    # noise twice. Full Intel: 2 gives 0.0138 m (4948 factors, iSAM2 1.8x slower, 0.65 mm
+    # from the batch optimum), 15 gives 0.0141 m (1901 factors, 0.014 mm); both beat 0.0150.
+    min_gap: int = Field(15, ge=2, description="keyframes back a neighbour must be (1: the anchor)")
+    spacing: int = Field(3, ge=1, description="neighbours at least this many keyframes apart")
+    min_inlier_ratio: float = Field(0.7, ge=0, le=1)
+    max_rmse: float = Field(0.05, gt=0)
+    max_sigma: float = Field(0.025, gt=0, description="largest position sigma of an accepted match (m)")
+    # The estimate is good locally: a match far from it is a wrong local minimum (or a
+    # loop, which is the loop search's business, with its consistency check).
+    max_correction_xy: float = Field(0.15, gt=0)
+    max_correction_theta: float = Field(np.radians(3.0), gt=0)
+    # The new scan's noise is in its chain factor too (the local map holds the neighbours'
+    # scans): a neighbour factor is not independent of the chain, and weighs less.
+    covariance_inflation: float = Field(3.0, ge=1.0)
+    icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.1)
+
+
+class NeighbourMatcher:
+    """Pairwise scan matching of a new keyframe against the overlapping earlier ones."""
+
+    def __init__(self, config: NeighbourConfig | None = None):
+        self.config = config or NeighbourConfig()
+        self.icp = PointToLineICP(self.config.icp)
+        self._references: dict[int, Reference] = {}
+        self.tried = 0
+        self.accepted = 0
+
+    def candidates(self, poses: np.ndarray, pose, new_row: int) -> list[int]:
+        """Rows at least min_gap below ``new_row`` whose poses overlap ``pose``, nearest first."""
+        cfg = self.config
+        exclude_from = new_row - cfg.min_gap + 1
+        if exclude_from <= 0:
+            return []
+        d = np.hypot(*(poses[:exclude_from, :2] - np.asarray(pose)[:2]).T)
+        turn = np.abs(wrap(poses[:exclude_from, 2] - pose[2]))
+        near = np.flatnonzero((d < cfg.radius) & (turn < cfg.max_angle))
+        out: list[int] = []
+        for row in near[np.argsort(d[near], kind="stable")]:
+            if all(abs(int(row) - o) >= cfg.spacing for o in out):
+                out.append(int(row))
+                if len(out) == cfg.max_neighbours:
+                    break
+        return out
+
+    def reference(self, key: int, scan: ScanPoints) -> Reference:
+        ref = self._references.get(key)
+        if ref is None:
+            ref = self._references[key] = Reference.build(scan.points, scan.normals, scan.weights)
+        return ref
+
+    def match(self, key_j: int, scan_j: ScanPoints, key_k: int, scan_k: ScanPoints, guess) -> RelativePoseFactor | None:
+        """The factor j -> k if k's scan matches j's near ``guess`` (k relative to j)."""
+        cfg = self.config
+        self.tried += 1
+        guess = np.asarray(guess, float)
+        m = self.icp.match(self.reference(key_j, scan_j), scan_k.points, guess)
+        if not m.converged or m.inlier_ratio < cfg.min_inlier_ratio or m.rmse > cfg.max_rmse:
+            return None
+        if float(np.sqrt(np.linalg.eigvalsh(m.covariance[:2, :2])[-1])) > cfg.max_sigma:
+            return None
+        corr = between(guess, m.pose)
+        if np.hypot(corr[0], corr[1]) > cfg.max_correction_xy or abs(corr[2]) > cfg.max_correction_theta:
+            return None
+        self.accepted += 1
+        return RelativePoseFactor(key_j, key_k, m.pose, m.covariance * cfg.covariance_inflation, "scan",
+                                  robust=True, source="lu-milios")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -16,6 +18,24 @@ class LoopSearchConfig(BaseModel):
     max_radius: float = Field(8.0, gt=0)
     max_candidates: int = Field(2, ge=1)
     spacing: int = Field(10, ge=1, description="candidates at least this many keyframes apart")
+    # Beside the radius: candidates the graph's own uncertainty allows. The relative pose
+    # of an older keyframe j seen from the current k has a covariance (iSAM2's joint
+    # marginal); j is a candidate when k's position relative to j could be within
+    # ``overlap`` of j's at the Mahalanobis gate.
+    gate: bool = True
+    gate_chi2: float = Field(13.8, gt=0, description="chi2 gate, 2 dof (13.8: 99.9 %)")
+    overlap: float = Field(2.0, gt=0, description="m apart two keyframes still see the same place")
+    gate_radius: float = Field(15.0, gt=0, description="m: older keyframes beyond are not considered")
+    gated_candidates: int = Field(2, ge=0, description="nearest keyframes outside the radius that are gated")
+    # A global search: after ``global_after`` m without an accepted loop, or when the gate
+    # is wider than the verifier's window, the best gated candidate is verified by a
+    # branch-and-bound search over a window as wide as the gate (within these bounds).
+    global_after: float = Field(20.0, gt=0, description="m travelled without an accepted loop")
+    global_every: int = Field(10, ge=1, description="keyframes between global searches")
+    global_window_xy: float = Field(4.0, gt=0)
+    global_window_theta: float = Field(np.radians(45.0), gt=0)
+    local_window_xy: float = Field(1.0, gt=0, description="what the verifier's default search covers (m)")
+    local_window_theta: float = Field(np.radians(20.0), gt=0)
 
 
 def loop_candidates(poses: np.ndarray, path_length: np.ndarray, current: int,
@@ -44,6 +64,71 @@ def loop_candidates(poses: np.ndarray, path_length: np.ndarray, current: int,
     return out
 
 
+def gate_distance(rel, cov) -> float:
+    """Squared Mahalanobis distance of k's position relative to j from j's (rel: pose of
+    k in j's frame; cov: its covariance in k's tangent)."""
+    c, s = np.cos(rel[2]), np.sin(rel[2])
+    R = np.array([[c, -s], [s, c]])
+    P = R @ np.asarray(cov)[:2, :2] @ R.T + 1e-9 * np.eye(2)
+    t = np.asarray(rel[:2], float)
+    return float(t @ np.linalg.solve(P, t))
+
+
+def overlap_gate(rel, cov, overlap: float) -> float:
+    """gate_distance to the nearest position that still overlaps j (within ``overlap``)."""
+    t = np.asarray(rel[:2], float)
+    n = float(np.hypot(*t))
+    shrunk = t * max(0.0, 1.0 - overlap / n) if n > 0 else t
+    return gate_distance([shrunk[0], shrunk[1], rel[2]], cov)
+
+
+def search_window(cov, chi2: float) -> tuple[float, float]:
+    """Half-widths (m, rad) of the region the gate allows: where a match must be searched."""
+    cov = np.asarray(cov)
+    xy = float(np.sqrt(chi2 * max(np.linalg.eigvalsh(cov[:2, :2])[-1], 0.0)))
+    return xy, float(np.sqrt(chi2 * max(cov[2, 2], 0.0)))
+
+
+def nearest_rows(poses: np.ndarray, current: int, end: int, radius: float, count: int, spacing: int,
+                 exclude=()) -> list[int]:
+    """Up to ``count`` rows below ``end`` within ``radius`` of row ``current``, nearest first,
+    ``spacing`` apart from each other and from ``exclude``."""
+    if end <= 0 or count <= 0:
+        return []
+    d = np.hypot(*(poses[:end, :2] - poses[current, :2]).T)
+    near = np.flatnonzero(d < radius)
+    out: list[int] = []
+    taken = list(exclude)
+    for row in near[np.argsort(d[near], kind="stable")]:
+        if all(abs(int(row) - o) >= spacing for o in taken):
+            out.append(int(row))
+            taken.append(int(row))
+            if len(out) == count:
+                break
+    return out
+
+
+@dataclass
+class LoopBook:
+    """What a robot's loop search did (RobotPipeline.loop_report) and what it took."""
+
+    verified: int = 0
+    gated: int = 0               # candidates the covariance gate added beside the radius
+    gated_out: int = 0           # radius candidates the gate said the graph excludes
+    global_searches: int = 0
+    global_accepted: int = 0
+    last_loop_path: float = 0.0  # path length at the last accepted loop
+    last_global_row: int = -10**9
+    neighbour_factors: int = 0   # Lu-Milios factors added
+    marginals: list = field(default_factory=list)      # per keyframe: its marginal when inserted (an upper bound)
+    queued: list = field(default_factory=list)         # accepted loops waiting for the next batched update
+    removed: int = 0             # loop factors the periodic TLS check took out
+    neighbour_ms: list = field(default_factory=list)   # per keyframe: neighbour matching
+    loop_ms: list = field(default_factory=list)        # per keyframe: loop search + verification
+    backend_ms: list = field(default_factory=list)     # per keyframe: iSAM2 updates + estimate
+    backend_cpu_ms: list = field(default_factory=list)  # the same in CPU time (a loaded machine's wall clock is not)
+
+
 class ConsistencyConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     small_xy: float = Field(0.15, gt=0, description="a loop moving the graph less than this (m) is accepted alone")
@@ -51,6 +136,11 @@ class ConsistencyConfig(BaseModel):
     pair_xy: float = Field(0.10, gt=0, description="two loops agreeing within this (m) confirm each other")
     pair_theta: float = Field(0.035, gt=0)
     window: int = Field(12, ge=1, description="keyframes a large loop waits for confirmation")
+    # A truncated-least-squares step at the current solution, every audit_every keyframes:
+    # a loop factor the optimum disagrees with by more than audit_chi2 (its own covariance)
+    # is an outlier the Huber kernel only down-weighted, and is taken out.
+    audit_every: int = Field(100, ge=0, description="keyframes between checks (0: never)")
+    audit_chi2: float = Field(16.3, gt=0, description="chi2 gate, 3 dof (16.3: 99.9 %)")
 
 
 class LoopConsistency:
@@ -93,3 +183,13 @@ class LoopConsistency:
             return confirmed + [factor]
         self.pending.append((current_row, factor))
         return []
+
+
+def tls_outliers(residuals: np.ndarray, factors: list, chi2: float) -> list:
+    """The factors whose residual (rows x, y, theta in their tangent) exceeds the chi2 gate
+    under their own covariance: the ones truncated least squares gives zero weight."""
+    if not len(factors):
+        return []
+    cov = np.array([f.covariance for f in factors])
+    d2 = np.einsum("ni,ni->n", residuals, np.linalg.solve(cov, residuals[..., None])[..., 0])
+    return [f for f, d in zip(factors, d2) if d > chi2]

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.factors import RelativePoseFactor
-from frontends.se2 import compose
+from frontends.se2 import adjoint, between, compose, inverse
 
 
 class GraphConfig(BaseModel):
@@ -27,8 +27,10 @@ class GraphConfig(BaseModel):
     loop_kernel: str = Field("huber", pattern="^(cauchy|huber)$")
     loop_kernel_width: float = Field(3.0, gt=0, description="in standard deviations")
     prior_sigma: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
-    # extra iSAM2 iterations after a loop closure: one update is a single GN step
-    loop_extra_updates: int = Field(2, ge=0)
+    # extra iSAM2 iterations after a loop closure: one update is a single GN step. Loops
+    # come nearly every keyframe (batched: RobotPipeline's loop_batch), so the next updates
+    # iterate too: 1 keeps the full Intel graph 0.014 mm from its batch optimum.
+    loop_extra_updates: int = Field(1, ge=0)
 
 
 # Variances a factor may carry: below, a matcher claims more than any laser gives;
@@ -86,6 +88,9 @@ class PoseGraph2D:
         self._row: dict[int, int] = {}
         self._stale = False
         self.loop_closures = 0
+        self._index: dict[int, int] = {}   # id(factor) -> iSAM2 factor index (remove_factors)
+        self.removed: list[RelativePoseFactor] = []   # factors taken out again (still in self.factors)
+        self._removed: set[int] = set()
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -100,10 +105,18 @@ class PoseGraph2D:
                                              noise_model(np.diag(np.square(self.config.prior_sigma)))))
         for f in factors:
             self._add_factor(graph, f)
-        self.isam.update(graph, values)
+        self._track(self.isam.update(graph, values), graph.size() - len(factors), factors)
+        # Loop factors may come with the keyframe (one update instead of two): they move
+        # the graph, so a few more iterations, and every cached pose is refreshed.
+        loops = any(f.kind == "loop" for f in factors)
+        for _ in range(self.config.loop_extra_updates if loops else 0):
+            self.isam.update()
         self._row[key] = len(self.keys)
         self.keys.append(key)
         self.stamps[key] = stamp
+        if loops:
+            self._refresh()
+            return
         new = self.isam.calculateEstimatePose2(key)
         self._poses = np.vstack([self._poses, [new.x(), new.y(), new.theta()]])
         self._stale = True
@@ -112,11 +125,34 @@ class PoseGraph2D:
         graph = gtsam.NonlinearFactorGraph()
         for f in factors:
             self._add_factor(graph, f)
-        self.isam.update(graph, gtsam.Values())
+        self._track(self.isam.update(graph, gtsam.Values()), 0, factors)
         if any(f.kind == "loop" for f in factors):
             for _ in range(self.config.loop_extra_updates):
                 self.isam.update()
         self._refresh()
+
+    def _track(self, result, offset: int, factors) -> None:
+        """Remember iSAM2's index of each factor (the graph's first ``offset`` are not ours)."""
+        idx = result.getNewFactorsIndices()
+        for i, f in enumerate(factors):
+            self._index[id(f)] = int(idx[offset + i])
+
+    def remove_factors(self, factors: list[RelativePoseFactor]) -> int:
+        """Take factors out of the graph (a rejected loop closure); returns how many were."""
+        ids = {id(f) for f in factors if id(f) in self._index}
+        if not ids:
+            return 0
+        self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [self._index.pop(i) for i in ids])
+        for _ in range(2):   # rare, and the graph may spring back a long way: iterate
+            self.isam.update()
+        gone = [f for f in self.factors if id(f) in ids]
+        self.loop_closures -= sum(1 for f in gone if f.kind == "loop")
+        # self.factors stays append-only (the durable store journals its tail): the
+        # removed ones are listed beside it.
+        self.removed.extend(gone)
+        self._removed.update(ids)
+        self._refresh()
+        return len(ids)
 
     def _add_factor(self, graph, f: RelativePoseFactor) -> None:
         robust = self.config.loop_kernel if f.robust else None
@@ -160,6 +196,37 @@ class PoseGraph2D:
 
     def marginal_covariance(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
+
+    def relative_covariance(self, key_j: int, key_k: int) -> np.ndarray:
+        """Covariance of the pose of k relative to j (in k's tangent), from iSAM2's joint
+        marginal of the two: what the graph knows of where k is seen from j. A few ms on
+        a few thousand keyframes (the Bayes tree's shortcuts are cached)."""
+        kv = gtsam.KeyVector()
+        kv.append(key_j)
+        kv.append(key_k)
+        joint = np.asarray(self.isam.jointMarginalCovariance(kv).fullMatrix())   # blocks j, k
+        rel = between(self._poses[self._row[key_j]], self._poses[self._row[key_k]])
+        # xi_rel = -Ad(rel^-1) xi_j + xi_k (right tangents)
+        J = np.hstack([-adjoint(inverse(rel)), np.eye(3)])
+        cov = J @ joint @ J.T
+        return 0.5 * (cov + cov.T)
+
+    def residuals(self, kind: str = "loop") -> tuple[np.ndarray, list[RelativePoseFactor]]:
+        """between(measurement, estimate) of every factor of ``kind`` (rows x, y, theta: the
+        factor's error in its tangent, to first order) at the current estimate."""
+        chosen = [f for f in self.factors if f.kind == kind and id(f) not in self._removed]
+        if not chosen:
+            return np.zeros((0, 3)), chosen
+        poses = self.poses()
+        a = poses[[self._row[f.from_key] for f in chosen]]
+        b = poses[[self._row[f.to_key] for f in chosen]]
+        return between(np.array([f.delta for f in chosen]), between(a, b)), chosen
+
+    def violations(self, kind: str = "loop") -> tuple[np.ndarray, np.ndarray, list[RelativePoseFactor]]:
+        """How far the current estimate is from each factor of ``kind``: translation (m)
+        and |rotation| (rad)."""
+        err, chosen = self.residuals(kind)
+        return np.hypot(err[:, 0], err[:, 1]), np.abs(err[:, 2]), chosen
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """One pose per scan: its keyframe's optimized pose composed with its offset."""

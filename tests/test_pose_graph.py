@@ -64,3 +64,53 @@ def test_bounded_covariance_keeps_factors_solvable():
     assert np.all(np.diag(bounded_covariance(np.full((3, 3), np.nan))) == VARIANCE_RANGE[1])
     good = np.array([[2e-4, 5e-5, 0], [5e-5, 1e-4, 0], [0, 0, 1e-5]])
     assert np.allclose(bounded_covariance(good), good)
+
+
+def test_relative_covariance_of_a_chain_is_its_factors_carried_along():
+    from frontends.se2 import adjoint, inverse
+    step, q = np.array([0.5, 0.0, 0.1]), np.diag([1e-4, 4e-4, 1e-4])
+    g = PoseGraph2D()
+    g.add_keyframe(0, 0.0, np.zeros(3))
+    pose = np.zeros(3)
+    for k in range(1, 30):
+        pose = compose(pose, step)
+        g.add_keyframe(k, float(k), pose, [RelativePoseFactor(k - 1, k, step, q)])
+    expected = np.zeros((3, 3))
+    A = adjoint(inverse(step))
+    for _ in range(17):                 # 3 -> 20
+        expected = A @ expected @ A.T + q
+    assert np.allclose(g.relative_covariance(3, 20), expected, atol=1e-9)
+    # Either order of the keys: the pose of the second seen from the first.
+    back = g.relative_covariance(20, 3)
+    assert np.all(np.linalg.eigvalsh(back) > 0) and not np.allclose(back, expected)
+    # A loop factor makes the two ends certain of each other.
+    g.add_factors([RelativePoseFactor(3, 20, between(g.poses()[3], g.poses()[20]), np.diag([1e-6, 1e-6, 1e-7]),
+                                      "loop", robust=True)])
+    assert np.trace(g.relative_covariance(3, 20)) < 0.01 * np.trace(expected)
+    trans, rot, loops = g.violations("loop")
+    assert len(loops) == 1 and trans[0] < 1e-3 and rot[0] < 1e-3
+
+
+def test_a_wrong_loop_is_found_by_the_tls_check_and_taken_out():
+    from graph.loops import tls_outliers
+    truth = _square()
+    cov = np.diag([0.01**2, 0.01**2, np.radians(0.5) ** 2])
+    g = PoseGraph2D()
+    g.add_keyframe(0, 0.0, truth[0])
+    for k in range(1, len(truth)):
+        g.add_keyframe(k, float(k), truth[k], [RelativePoseFactor(k - 1, k, between(truth[k - 1], truth[k]), cov)])
+    last = len(truth) - 1
+    loop_cov = np.diag([1e-4, 1e-4, 1e-5])
+    good = RelativePoseFactor(0, last, between(truth[0], truth[last]), loop_cov, "loop", robust=True)
+    wrong = RelativePoseFactor(10, 50, between(truth[10], truth[50]) + [1.5, -1.0, 0.3], loop_cov, "loop", robust=True)
+    g.add_factors([good, wrong])
+    def off():
+        return np.abs(between(truth, g.poses())).max()
+
+    bent = off()
+    err, loops = g.residuals("loop")
+    assert tls_outliers(err, loops, 16.3) == [wrong]
+    assert g.remove_factors([wrong]) == 1 and g.loop_closures == 1
+    assert g.residuals("loop")[1] == [good] and g.removed == [wrong]
+    assert off() < 0.1 * bent
+    assert g.remove_factors([wrong]) == 0
