@@ -198,6 +198,18 @@ class Laser2DFrontend:
                                   local, match, kf, factor)
         return FrontendResult(stamp, anchor.key, relative, cov, local, match, None, None)
 
+    def restore(self, keyframes: list[tuple[int, float, np.ndarray, np.ndarray]], next_key: int,
+                last_local, last_odom) -> None:
+        """Resume after a restart: the last keyframes (key, stamp, local pose, points), the
+        next key to give out and where the last scan was (local frame and odometry)."""
+        self.keyframes.clear()
+        for key, stamp, local_pose, points in keyframes[-self.config.local_map_keyframes:]:
+            self._next_key = key
+            self._add_keyframe(stamp, local_pose, points)
+        self._next_key = next_key
+        self._last_local = np.asarray(last_local, float).copy()
+        self._last_odom = np.asarray(last_odom, float).copy()
+
     def _add_keyframe(self, stamp: float, local_pose, points) -> Keyframe:
         cfg = self.config
         scan = make_scan_points(points, cfg.normal_neighbours, cfg.normal_radius)

@@ -29,8 +29,9 @@ class GraphConfig(BaseModel):
     prior_sigma: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
     # extra iSAM2 iterations after a loop closure: one update is a single GN step. Loops
     # come nearly every keyframe (batched: RobotPipeline's loop_batch), so the next updates
-    # iterate too: 1 keeps the full Intel graph 0.014 mm from its batch optimum.
-    loop_extra_updates: int = Field(1, ge=0)
+    # iterate anyway: on full Intel 0 leaves the graph 0.3 mm / 0.002 deg from its batch
+    # optimum (1: 0.014 mm) and takes the backend's p99 from 69 to 52 ms.
+    loop_extra_updates: int = Field(0, ge=0)
 
 
 # Variances a factor may carry: below, a matcher claims more than any laser gives;
@@ -137,13 +138,15 @@ class PoseGraph2D:
         for i, f in enumerate(factors):
             self._index[id(f)] = int(idx[offset + i])
 
-    def remove_factors(self, factors: list[RelativePoseFactor]) -> int:
-        """Take factors out of the graph (a rejected loop closure); returns how many were."""
+    def remove_factors(self, factors: list[RelativePoseFactor], iterations: int = 2) -> int:
+        """Take factors out of the graph (a rejected loop closure); returns how many were.
+        ``iterations``: extra iSAM2 updates (the graph may spring back a long way; later
+        updates iterate too)."""
         ids = {id(f) for f in factors if id(f) in self._index}
         if not ids:
             return 0
         self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [self._index.pop(i) for i in ids])
-        for _ in range(2):   # rare, and the graph may spring back a long way: iterate
+        for _ in range(iterations):
             self.isam.update()
         gone = [f for f in self.factors if id(f) in ids]
         self.loop_closures -= sum(1 for f in gone if f.kind == "loop")
@@ -235,3 +238,55 @@ class PoseGraph2D:
         poses = self.poses()
         rows = np.fromiter((self._row[a] for a in self.scans.anchors), dtype=np.int64, count=len(self.scans))
         return np.asarray(self.scans.stamps), compose(poses[rows], np.asarray(self.scans.relative))
+
+    # -- restoring a stored graph, and the covariances queries report ----------------------------
+    def restore(self, keys, stamps, initial: np.ndarray, factors: list[RelativePoseFactor],
+                removed: set[int] = frozenset()) -> None:
+        """Load a whole stored graph into an empty one: batch LM from ``initial`` (the stored
+        estimates), then one iSAM2 update at the optimum, so later keyframes continue
+        incrementally from the same solution as before the restart. ``removed``: positions
+        in ``factors`` that had been taken out again (listed, not optimized)."""
+        if self.keys:
+            raise ValueError("restore() needs an empty graph")
+        if not len(keys):
+            return
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for k, p in zip(keys, np.asarray(initial, float)):
+            values.insert(int(k), gtsam.Pose2(*p))
+        graph.add(gtsam.PriorFactorPose2(int(keys[0]), gtsam.Pose2(*initial[0]),
+                                         noise_model(np.diag(np.square(self.config.prior_sigma)))))
+        kept = []
+        for i, f in enumerate(factors):
+            if i in removed:
+                self.factors.append(f)  # the list stays append-only, aligned with the store
+                self.removed.append(f)
+                self._removed.add(id(f))
+            else:
+                self._add_factor(graph, f)
+                kept.append(f)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setRelativeErrorTol(1e-10)
+        params.setMaxIterations(100)
+        optimum = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        self._track(self.isam.update(graph, optimum), 1, kept)  # 1: the prior comes first
+        self.keys = [int(k) for k in keys]
+        self._row = {k: i for i, k in enumerate(self.keys)}
+        self.stamps = {int(k): float(t) for k, t in zip(keys, stamps)}
+        self._refresh()
+
+    def joint_marginals(self, pairs) -> list[np.ndarray]:
+        """6x6 joint covariances of keyframe pairs (tangent of a, then of b), one factorization."""
+        m = gtsam.Marginals(self.isam.getFactorsUnsafe(), self.isam.calculateEstimate())
+        out = []
+        for a, b in pairs:
+            if a == b:
+                c = np.asarray(m.marginalCovariance(a))
+                out.append(np.block([[c, c], [c, c]]))
+                continue
+            kv = gtsam.KeyVector()
+            kv.append(int(a))
+            kv.append(int(b))
+            j = m.jointMarginalCovariance(kv)
+            out.append(np.block([[j.at(a, a), j.at(a, b)], [j.at(b, a), j.at(b, b)]]))
+        return out

@@ -296,13 +296,31 @@ def _check_fresh(session: zenoh.Session, robot: str, timeout: float) -> None:
                        "(replay under another robot name, or restart the service)")
 
 
+def _resume_point(session: zenoh.Session, robot: str, timeout: float) -> Optional[float]:
+    """The stamp of the robot's last stored scan (None: a new robot), once it is restored."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            status = query_one(session, keys.robot_status(robot), RobotStatus, timeout)
+        except UnknownRobot:
+            return None
+        if not status.restoring:
+            return status.last_scan_stamp
+        if time.monotonic() > deadline:
+            raise ServiceUnavailable(f"robot {robot!r} is still restoring its stored map after {timeout:g} s")
+        time.sleep(0.1)
+
+
 def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, realtime: bool = False,
                   window: int = 8, timeout: float = 30.0, connect_timeout: float = 10.0,
                   sensor: str = "laser", progress: Optional[Callable[[int, int], None]] = None,
-                  probe_latency: bool = False, probe_period: float = 0.02) -> ReplayResult:
+                  probe_latency: bool = False, probe_period: float = 0.02, resume: bool = False) -> ReplayResult:
     """Replay ``log_data`` as robot ``robot``; see the module docstring.
 
     ``progress(acked, total)`` is called from this thread as acks come in.
+    ``resume``: the robot may already be known (a service restarted on its --data-dir):
+    send only what comes after its last stored scan; the result then covers every scan
+    the service holds for it, from this replay and before.
     """
     validate_name(robot, "robot")
     validate_name(sensor, "sensor")
@@ -330,7 +348,12 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
             session.declare_publisher(keys.odom(robot), congestion_control=block) as odom_pub, \
             session.declare_publisher(keys.scan(robot, sensor), congestion_control=block) as scan_pub:
         wait_for_service(session, connect_timeout, (odom_pub, scan_pub))
-        _check_fresh(session, robot, connect_timeout)
+        if resume:
+            after = _resume_point(session, robot, max(timeout, connect_timeout))
+            if after is not None:
+                records = [r for r in records if r.stamp > after]
+        else:
+            _check_fresh(session, robot, connect_timeout)
         prober = PoseProber(session, robot, probe_period) if probe_latency else None
         if prober is not None:
             prober.__enter__()
@@ -366,6 +389,14 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
         traj = query_trajectory(session, robot, timeout)
 
     accepted = [a for a in tracker.acks if a.accepted]
+    if resume:  # the trajectory also holds scans stored before: take them all, by stamp
+        by_stamp = {round(r.stamp, 6): r for r in scans}
+        held = [by_stamp.get(round(float(t), 6)) for t in traj.stamps]
+        if any(r is None for r in held):
+            raise DataError(f"service trajectory of robot {robot!r} has stamps that are not in this log")
+        ms = {a.seq: a.processing_ms for a in accepted}
+        accepted = [ScanAck(seq=r.seq, stamp=r.stamp, accepted=True, processing_ms=ms.get(r.seq, 0.0))
+                    for r in held]
     if len(traj) != len(accepted):
         raise DataError(f"service trajectory has {len(traj)} rows but {len(accepted)} scans were accepted")
     sent_stamps = np.array([by_seq[a.seq].stamp for a in accepted])

@@ -10,6 +10,7 @@ from typing import Callable
 import numpy as np
 
 from frontends.scan2d import ranges_to_points
+from frontends.se2 import tangent_to_world
 
 from .errors import Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
 from .pipeline import PipelineConfig, RobotPipeline
@@ -52,14 +53,76 @@ class LocalBackend:
         out = pipe.add_scan(stamp, points, None if odom is None else np.asarray(odom, float))
         return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
                 "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected}
+                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
+                **self._report()}
+
+    def _report(self) -> dict:
+        """Status extras: loop precision (refreshed when the loops change, or every 200 scans:
+        it re-reads the whole estimate) or, when localizing, the fix."""
+        pipe = self.pipeline
+        if hasattr(pipe, "relocalize"):
+            return {"mode": "localization", "localized": bool(pipe.localized),
+                    "relocalizations": int(pipe.relocalizations)}
+        report = getattr(pipe, "loop_report", None)
+        if report is None:
+            return {}
+        key = (pipe.loops_accepted, pipe.scans_processed // 200)
+        if getattr(self, "_report_key", None) != key:
+            self._report_key = key
+            r = report()
+            self._last_report = {"loops_pending": int(r.get("pending", 0)), "loop_precision": r.get("precision"),
+                                 "loops_violated": int(r.get("violated", 0))}
+        return self._last_report
 
     def trajectory(self):
         stamps, poses = self.pipeline.trajectory()
         return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
 
+    def summary(self) -> dict:
+        """Counters of a pipeline that may have been restored from its store."""
+        pipe = self.pipeline
+        last = pipe._last_scan_stamp
+        return {"scans_processed": pipe.scans_processed, "keyframes": len(pipe.graph),
+                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
+                "last_scan_stamp": float(last) if np.isfinite(last) else None}
+
+    def map_bytes(self) -> bytes:
+        """The robot's map as a zenloc map file (what ``zenloc map save`` writes)."""
+        import tempfile
+        from pathlib import Path
+
+        from .durable import snapshot
+        from .store import SQLiteStore
+
+        pipe = self.pipeline
+        if not isinstance(pipe, RobotPipeline):
+            raise BadInput(f"robot {pipe.name!r} localizes on a saved map: it makes no map of its own")
+        if not len(pipe.graph):
+            raise NotReady(f"robot {pipe.name!r} has no keyframes yet")
+        with tempfile.TemporaryDirectory(prefix="zenloc-map-") as d:
+            path = Path(d) / "map.zlmap"
+            with SQLiteStore(path, pipe.name) as store:
+                store.write_map(snapshot(pipe))
+            return path.read_bytes()
+
+    def relocalize(self, hint, sigma_xy: float, sigma_theta: float) -> dict:
+        pipe = self.pipeline
+        if not hasattr(pipe, "relocalize"):
+            raise BadInput(f"robot {pipe.name!r} is mapping, not localizing on a saved map "
+                           "(serve --map FILE): there is no saved map to search")
+        cov = None if hint is None else np.diag([sigma_xy ** 2, sigma_xy ** 2, sigma_theta ** 2])
+        r = pipe.relocalize(None if hint is None else np.asarray(hint, float), cov)
+        B = tangent_to_world(float(r.pose[2]))  # the wire's covariances are world-additive
+        return {"success": bool(r.success), "pose": np.asarray(r.pose, float),
+                "covariance": B @ np.asarray(r.covariance, float) @ B.T,
+                "score": float(r.score), "confidence": float(r.confidence), "reason": r.reason,
+                "seconds": float(r.seconds), "candidates": int(r.candidates_tried),
+                "stamp": float(pipe._last_scan_stamp)}
+
     def close(self, timeout: float = 0.0) -> None:
-        pass
+        store = getattr(self.pipeline, "store", None)
+        if store is not None:
+            store.close()
 
 
 class WorkerFailed(ZenlocError):
@@ -87,6 +150,7 @@ def worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> Non
         except (EOFError, OSError):
             return
         if op == "close":
+            backend.close()
             return
         try:
             reply = ("ok", getattr(backend, op)(*args))
@@ -101,12 +165,31 @@ def worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> Non
             return
 
 
+def _die_with_parent() -> None:
+    """Exit when the service process is gone (even by kill -9), so an orphan never keeps
+    working on a robot whose store a restarted service resumes. (Not PR_SET_PDEATHSIG: it
+    fires when the creating *thread* exits, and backends are created on zenoh's threads.)
+    The store's flock covers the scan an orphan may still be finishing."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="zenloc-parent-watch", daemon=True).start()
+
+
 def worker_entry() -> None:
     """Child process entry: ``python -c "import service.workers as w; w.worker_entry()" FD``."""
     import signal
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent owns Ctrl-C and stops us
+    _die_with_parent()
     # Scan matching is throughput work; answering queries is latency work. A lower
     # priority lets the kernel run the service's query threads the moment they wake.
     try:
@@ -211,6 +294,15 @@ class ProcessBackend:
 
     def trajectory(self):
         return self._call("trajectory")
+
+    def summary(self):
+        return self._call("summary")
+
+    def map_bytes(self):
+        return self._call("map_bytes")
+
+    def relocalize(self, *args):
+        return self._call("relocalize", *args)
 
     def close(self, timeout: float = 5.0) -> None:
         import subprocess

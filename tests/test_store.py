@@ -1,0 +1,127 @@
+"""The durable store: what a scan adds is on disk when add_scan returns, and a restart
+resumes the same map (a real Intel segment, restarted in the middle)."""
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from frontends.factors import RelativePoseFactor
+from frontends.scan2d import ranges_to_points
+from service.carmen import OdomRecord
+from service.durable import durable_pipeline, snapshot
+from service.errors import DataError, ServiceUnavailable
+from service.metrics import load_relations, relation_error
+from service.pipeline import PipelineConfig
+from service.store import (KeyframeRow, ScanBatch, ScanRow, SQLiteStore, read_map, robot_store_path,
+                           stored_robots)
+
+
+def _batch(i, kf=True):
+    rows = [KeyframeRow(i, float(i), np.array([i, 0, 0.1]), np.array([i, 0, 0.0]), np.zeros(3),
+                        np.random.default_rng(i).normal(size=(50, 2)))] if kf else []
+    factors = [RelativePoseFactor(i - 1, i, np.array([1.0, 0, 0]), np.eye(3) * 1e-4, "scan", source="icp")] if i else []
+    return ScanBatch(ScanRow(float(i), i, np.zeros(3), np.array([i, 0, 0.0]), np.zeros(3)), rows, factors,
+                     first_factor=max(i - 1, 0), meta={"loops_accepted": i})
+
+
+def test_round_trip_and_one_writer(tmp_path):
+    path = tmp_path / "r1.zlmap"
+    with SQLiteStore(path, "r1") as store:
+        for i in range(5):
+            store.append(_batch(i))
+        with pytest.raises(ServiceUnavailable, match="in use"):
+            SQLiteStore(path, "r1", lock_timeout=0.2)
+    m = read_map(path)
+    assert m.robot == "r1" and len(m.keyframes) == 5 and len(m.factors) == 4 and len(m.scans) == 5
+    assert m.meta["loops_accepted"] == 4 and m.last_scan_stamp == 4.0
+    np.testing.assert_array_equal(m.keyframes[3].points, _batch(3).keyframes[0].points)
+    np.testing.assert_array_equal(m.factors[0].covariance, np.eye(3) * 1e-4)
+    assert stored_robots(tmp_path) == ["r1"] and m.removed == set()
+
+
+def test_a_removed_factor_stays_removed(tmp_path):
+    path = tmp_path / "r.zlmap"
+    with SQLiteStore(path, "r") as store:
+        for i in range(4):
+            store.append(_batch(i))
+        b = _batch(4)
+        b.removed.append(1)  # the second factor (keyframe 1 -> 2) taken out again
+        store.append(b)
+    m = read_map(path)
+    assert len(m.factors) == 4 and m.removed == {1}
+
+
+def test_a_failed_transaction_leaves_nothing(tmp_path):
+    with SQLiteStore(tmp_path / "r.zlmap", "r") as store:
+        store.append(_batch(0))
+        with pytest.raises(sqlite3.IntegrityError):
+            store.append(_batch(0))  # the same keyframe key twice
+        assert len(store.load().scans) == 1
+
+
+def test_not_a_map(tmp_path):
+    bad = tmp_path / "x.zlmap"
+    bad.write_bytes(b"not sqlite at all" * 100)
+    with pytest.raises(DataError):
+        read_map(bad)
+    with pytest.raises(DataError):
+        read_map(tmp_path / "missing.zlmap")
+
+
+def _feed(pipe, records):
+    for r in records:
+        if isinstance(r, OdomRecord):
+            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+        else:
+            pipe.add_scan(r.stamp, ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max,
+                                                    r.mount, pipe.config.laser.max_range), r.odom)
+
+
+@pytest.mark.realdata
+def test_restart_in_the_middle_resumes_the_same_map(tmp_path, intel_head, data_dir):
+    cfg = PipelineConfig()
+    records = [r for r in intel_head.records if r.stamp - intel_head.records[0].stamp < 250]
+    cut = len(records) // 2
+    whole = durable_pipeline(cfg, str(tmp_path / "a"), "intel")
+    _feed(whole, records)
+    first = durable_pipeline(cfg, str(tmp_path / "b"), "intel")
+    _feed(first, records[:cut])
+    n_kf, n_f, n_s = len(first.keyframes), len(first.graph.factors), len(first.graph.scans)
+    first.store.close()  # what a kill leaves: the committed transactions
+    stored = read_map(robot_store_path(tmp_path / "b", "intel"))
+    assert (len(stored.keyframes), len(stored.factors), len(stored.scans)) == (n_kf, n_f, n_s)
+
+    second = durable_pipeline(cfg, str(tmp_path / "b"), "intel")
+    assert len(second.keyframes) == n_kf and len(second.graph.scans) == n_s
+    np.testing.assert_allclose(second.graph.poses(), first.graph.poses(), atol=1e-3)
+    last_scan = stored.last_scan_stamp
+    _feed(second, [r for r in records[cut:] if r.stamp > last_scan])
+    st_a, pa = whole.trajectory()
+    st_b, pb = second.trajectory()
+    np.testing.assert_array_equal(st_a, st_b)
+    rel = load_relations(data_dir / "carmen" / "intel.relations")
+    written = np.array([r.stamp_written for r in records if not isinstance(r, OdomRecord)])
+    keep = np.isin(np.round(rel[:, 0], 6), np.round(written, 6)) & np.isin(np.round(rel[:, 1], 6), np.round(written, 6))
+    ea, eb = relation_error(written, pa, rel[keep]), relation_error(written, pb, rel[keep])
+    assert eb.trans.mean() <= 1.05 * ea.trans.mean() + 1e-3
+    # and the whole run is on disk as it is in memory
+    whole.store.close()
+    again = read_map(robot_store_path(tmp_path / "a", "intel"))
+    assert len(again.scans) == len(st_a) and len(again.factors) == len(whole.graph.factors)
+    m = snapshot(second)
+    assert len(m.keyframes) == len(second.keyframes)
+
+
+def test_restored_graph_keeps_removals_and_can_remove_more():
+    from graph.pose_graph import PoseGraph2D
+
+    chain = [RelativePoseFactor(k, k + 1, np.array([1.0, 0, 0]), np.eye(3) * 1e-4, "scan") for k in range(4)]
+    wrong = RelativePoseFactor(0, 4, np.array([0.0, 3.0, 0]), np.eye(3) * 1e-4, "loop", robust=True)
+    fine = RelativePoseFactor(0, 4, np.array([4.0, 0, 0]), np.eye(3) * 1e-3, "loop", robust=True)
+    g = PoseGraph2D()
+    g.restore(list(range(5)), [float(k) for k in range(5)], np.c_[np.arange(5.0), np.zeros(5), np.zeros(5)],
+              chain + [wrong, fine], removed={4})
+    assert len(g.factors) == 6 and g.removed == [wrong] and g.loop_closures == 1
+    np.testing.assert_allclose(g.poses()[4], [4.0, 0, 0], atol=1e-6)  # the removed loop pulls nothing
+    assert g.remove_factors([fine]) == 1 and g.removed == [wrong, fine]
