@@ -31,11 +31,14 @@ from .models import (
     Pose2D,
     PoseEstimate2D,
     PoseQuery,
+    RelocalizeQuery,
+    RelocalizeResult2D,
     RobotStatus,
     ScanAck,
     ServiceStatus,
     Trajectory2D,
     parse_pose_query,
+    parse_relocalize_query,
 )
 from .names import validate_name
 from .wire import MAX_MESSAGE_BYTES, TYPE_IDS, WIRE_VERSION, decode, encode
@@ -68,6 +71,9 @@ __all__ = [
     "ServiceStatus",
     "PoseQuery",
     "parse_pose_query",
+    "RelocalizeQuery",
+    "RelocalizeResult2D",
+    "parse_relocalize_query",
     "encode",
     "decode",
 ]

@@ -10,6 +10,11 @@
     zenloc/<robot>/ack             pub   ScanAck         service -> *, once per processed
                                                          scan (replay flow control)
     zenloc/<robot>/status          query RobotStatus
+    zenloc/<robot>/map             query a zenloc map file (SQLite bytes, see service/store.py):
+                                         the robot's keyframes, scans and factors
+    zenloc/<robot>/relocalize      query RelocalizeResult2D: search the saved map for the
+                                         robot's latest scan; ``?x=&y=&theta=&sigma_xy=&sigma_theta=``
+                                         restricts it to a region (an initial pose)
     zenloc/status                  query ServiceStatus
 
 ``<robot>`` and ``<sensor>`` are names (see proto.names): they can never
@@ -43,13 +48,17 @@ __all__ = [
     "ack",
     "status",
     "robot_status",
+    "map",
+    "relocalize",
+    "MAP_QUERY_ALL",
+    "RELOCALIZE_QUERY_ALL",
     "parse",
 ]
 
 PREFIX = "zenloc"
 
-Kind = Literal["odom", "scan", "pose", "trajectory", "errors", "ack", "status"]
-KINDS: tuple[str, ...] = ("odom", "scan", "pose", "trajectory", "errors", "ack", "status")
+Kind = Literal["odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize"]
+KINDS: tuple[str, ...] = ("odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize")
 # kinds that are a single chunk after the robot (scan takes a sensor chunk)
 _ROBOT_LEAF_KINDS = frozenset(KINDS) - {"scan"}
 
@@ -62,6 +71,8 @@ INPUT_ALL = f"{PREFIX}/*/**"
 POSE_QUERY_ALL = f"{PREFIX}/*/pose"
 TRAJECTORY_QUERY_ALL = f"{PREFIX}/*/trajectory"
 ROBOT_STATUS_ALL = f"{PREFIX}/*/status"
+MAP_QUERY_ALL = f"{PREFIX}/*/map"
+RELOCALIZE_QUERY_ALL = f"{PREFIX}/*/relocalize"
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +116,14 @@ def status() -> str:
 
 def robot_status(robot: str) -> str:
     return _robot_key(robot, "status")
+
+
+def map(robot: str) -> str:  # noqa: A001 - the key's name
+    return _robot_key(robot, "map")
+
+
+def relocalize(robot: str) -> str:
+    return _robot_key(robot, "relocalize")
 
 
 def parse(key: str) -> ParsedKey:

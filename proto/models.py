@@ -49,6 +49,9 @@ __all__ = [
     "ServiceStatus",
     "PoseQuery",
     "parse_pose_query",
+    "RelocalizeQuery",
+    "RelocalizeResult2D",
+    "parse_relocalize_query",
 ]
 
 MAX_BEAMS = 8192
@@ -339,8 +342,9 @@ class PoseEstimate2D(_PoseLike, _Model):
     covariance: Covariance = Field(description="3x3 [x, y, theta] covariance (m^2, rad^2); symmetric PSD")
     frame_id: FrameName = "map"
     child_frame_id: FrameName = "base_link"
-    source: Literal["fused", "graph", "odometry"] = Field(
-        description="graph: optimised keyframe; fused: graph + odometry since; odometry: no graph yet"
+    source: Literal["fused", "graph", "odometry", "relocalize"] = Field(
+        description="graph: optimised keyframe; fused: graph + odometry since; odometry: no graph yet; "
+                    "relocalize: found by a search of the saved map"
     )
 
 
@@ -406,6 +410,18 @@ class RobotStatus(_Model):
     loop_closures_rejected: Count = 0
     queue_depth: Count = 0
     last_stamp: Optional[Finite] = Field(None, description="stamp of the newest input, seconds")
+    last_scan_stamp: Optional[Finite] = Field(
+        None, description="stamp of the newest processed scan (stored, with --data-dir): a resuming robot "
+                          "sends what comes after it")
+    restoring: bool = Field(False, description="still loading its stored map: counters not final yet")
+    mode: Literal["mapping", "localization"] = Field("mapping", description="localization: on a saved map")
+    loop_closures_pending: Count = Field(0, description="verified, waiting for a consistent second one")
+    loop_precision: Optional[Finite] = Field(
+        None, ge=0, le=1, description="share of accepted loop closures the current solution violates by no more "
+                                      "than 20 cm and 1 deg (None: no loops yet)")
+    loop_closures_violated: Count = 0
+    localized: bool = Field(False, description="localization mode: the robot has a fix on the map")
+    relocalizations: Count = Field(0, description="localization mode: fixes found by searching the map")
     errors_by_code: dict[CodeName, Count] = Field(default_factory=dict)
 
 
@@ -450,3 +466,65 @@ def parse_pose_query(parameters: str) -> PoseQuery:
         return PoseQuery.model_validate(fields)
     except ValidationError as exc:
         raise ValidationFailed.from_pydantic(exc, "PoseQuery") from None
+
+
+class RelocalizeQuery(_Model):
+    """Where to search: nothing = the whole map; x, y, theta (+ sigmas) = a start prior."""
+
+    x: Optional[Finite] = None
+    y: Optional[Finite] = None
+    theta: Optional[Finite] = None
+    sigma_xy: Finite = Field(1.0, gt=0, le=1e3, description="m, of the prior")
+    sigma_theta: Finite = Field(0.35, gt=0, le=10.0, description="rad, of the prior")
+
+    @model_validator(mode="after")
+    def _all_or_none(self) -> "RelocalizeQuery":
+        given = [v is not None for v in (self.x, self.y, self.theta)]
+        if any(given) and not all(given):
+            raise ValueError("give x, y and theta together (or none of them: the whole map)")
+        return self
+
+    @property
+    def hint(self):
+        return None if self.x is None else (self.x, self.y, self.theta)
+
+    def to_parameters(self) -> str:
+        if self.x is None:
+            return ""
+        return (f"x={self.x!r};y={self.y!r};theta={self.theta!r};sigma_xy={self.sigma_xy!r};"
+                f"sigma_theta={self.sigma_theta!r}")
+
+
+class RelocalizeResult2D(_Model):
+    success: bool
+    pose: Optional[PoseEstimate2D] = Field(None, description="the pose found (map frame), when success")
+    score: Finite = Field(ge=0, description="how well the scan fits the map there, 0..1")
+    confidence: Finite = Field(ge=0, le=1, description="how clearly it beats the next distinct place")
+    reason: str = Field(max_length=_MAX_MESSAGE, description='"ok" or why it failed')
+    seconds: Finite = Field(ge=0, description="search time")
+    candidates: Count = 0
+
+
+def parse_relocalize_query(parameters: str) -> RelocalizeQuery:
+    """Parse "x=..;y=..;theta=..[;sigma_xy=..;sigma_theta=..]" ("" = the whole map); strict."""
+    if not isinstance(parameters, str):
+        raise ValidationFailed("invalid RelocalizeQuery: parameters must be str")
+    fields: dict[str, str] = {}
+    for item in parameters.removeprefix("?").replace("&", ";").split(";"):
+        if not item:
+            continue
+        name, eq, value = item.partition("=")
+        if name.startswith("_"):
+            continue
+        if name not in RelocalizeQuery.model_fields:
+            raise ValidationFailed(f"invalid RelocalizeQuery: unknown parameter {name[:64]!r}",
+                                   [(name[:64], "unknown parameter")])
+        if not eq or not value.strip():
+            raise ValidationFailed(f"invalid RelocalizeQuery: {name} needs a value", [(name, "missing value")])
+        if name in fields:
+            raise ValidationFailed(f"invalid RelocalizeQuery: {name} given twice", [(name, "repeated")])
+        fields[name] = value.strip()
+    try:
+        return RelocalizeQuery.model_validate(fields)
+    except ValidationError as exc:
+        raise ValidationFailed.from_pydantic(exc, "RelocalizeQuery") from None

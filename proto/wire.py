@@ -47,6 +47,8 @@ from .models import (
     Pose2D,
     PoseEstimate2D,
     PoseQuery,
+    RelocalizeQuery,
+    RelocalizeResult2D,
     RobotStatus,
     ScanAck,
     ServiceStatus,
@@ -70,6 +72,8 @@ TYPE_IDS: dict[type, int] = {
     RobotStatus: 8,
     ServiceStatus: 9,
     PoseQuery: 10,
+    RelocalizeQuery: 11,
+    RelocalizeResult2D: 12,
 }
 _BY_ID: dict[int, type] = {v: k for k, v in TYPE_IDS.items()}
 

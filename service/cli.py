@@ -7,6 +7,9 @@
                    [--probe-latency] [--json FILE]
     zenloc eval    TRAJ.tum --relations FILE
     zenloc status  [--connect EP] [--robot NAME]
+    zenloc map save ROBOT FILE [--connect EP]      zenloc map info FILE
+    zenloc relocalize ROBOT [--x X --y Y --theta T] [--connect EP]
+    zenloc serve ... [--data-dir DIR | --map FILE]
 
 Errors end the command with one line on stderr (``zenloc: error: ...``) and an
 exit code from one table (see ``exit_code``):
@@ -371,6 +374,10 @@ def serve(
     max_queue: Optional[int] = typer.Option(None, "--max-queue", help="messages queued per robot (default: 256)"),
     status_every: Optional[float] = typer.Option(None, "--status-every", help="seconds between status lines"),
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="keep every robot's map in DIR "
+                                            "(written before each scan is acked; resumed on restart)"),
+    map_file: Optional[Path] = typer.Option(None, "--map", help="localize every robot on this saved map "
+                                            "(zenloc map save), frozen, instead of mapping"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the localization service until Ctrl-C or SIGTERM."""
@@ -393,6 +400,11 @@ def serve(
             updates["max_queue"] = max_queue
         if status_every is not None:
             updates["status_every"] = status_every
+        if data_dir is not None:
+            updates["data_dir"] = str(data_dir)
+        if map_file is not None:
+            _need_file(map_file, "map file")
+            updates["map"] = str(map_file)
         try:
             cfg = ServiceConfig.model_validate({**cfg.model_dump(), **updates})
         except ValidationError as exc:
@@ -407,7 +419,8 @@ def serve(
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
-                               max_input_bytes=cfg.max_input_bytes) as service:
+                               max_input_bytes=cfg.max_input_bytes, data_dir=cfg.data_dir, map_file=cfg.map,
+                               localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
             for s, handler in previous.items():
@@ -496,6 +509,8 @@ def run(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
     config: Optional[Path] = typer.Option(None, "--config", help="service config JSON (its pipeline part is used)"),
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
+    map_out: Optional[Path] = typer.Option(None, "--map-out", help="save the map made from the log "
+                                           "(for zenloc serve --map)"),
     log_level: str = typer.Option("WARNING", "--log-level"),
 ) -> None:
     """Service and replay in one process, over two zenoh sessions on loopback."""
@@ -519,17 +534,24 @@ def run(
                 result = replay_carmen(session, name, data, realtime=realtime, window=window, timeout=timeout,
                                        progress=update, probe_latency=probe_latency)
             status = service.robot_status(name)
+            map_data = _fetch_map(session, name, timeout) if map_out is not None else None
         figures = _figures(result, log_path, seconds)
         figures["matcher"] = cfg.pipeline.laser.matcher
         figures["keyframes"] = status.keyframes
         figures["loop_closures"] = {"accepted": status.loop_closures_accepted,
-                                    "rejected": status.loop_closures_rejected}
+                                    "rejected": status.loop_closures_rejected,
+                                    "pending": status.loop_closures_pending,
+                                    "precision": status.loop_precision}
         _peak_rss(figures)
         _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
+        precision = "-" if status.loop_precision is None else f"{100 * status.loop_precision:.1f} %"
         console.print(f"{status.keyframes} keyframes, loop closures {status.loop_closures_accepted} accepted / "
-                      f"{status.loop_closures_rejected} rejected", highlight=False)
+                      f"{status.loop_closures_rejected} rejected, precision {precision} (held by the final "
+                      "solution within 20 cm and 1 deg)", highlight=False)
         if json_out is not None:
             _write_json(json_out, figures)
+        if map_data is not None:
+            _write_map(map_out, name, map_data)
 
 
 @app.command("eval")
@@ -576,6 +598,110 @@ def status(
             console.print(head, highlight=False)
         for r in robots:
             console.print_json(r.model_dump_json())
+
+
+map_app = typer.Typer(help="Saved maps: save a robot's map from a running service, show a map file.",
+                      no_args_is_help=True)
+app.add_typer(map_app, name="map")
+
+
+@map_app.command("save")
+def map_save(
+    robot: str = typer.Argument(..., help="robot whose map to save"),
+    path: Path = typer.Argument(..., metavar="FILE", help="map file to write (.zlmap)"),
+    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
+                                                "(default: tcp/127.0.0.1:7447)"),
+    timeout: float = typer.Option(60.0, "--timeout"),
+) -> None:
+    """Write a robot's graph and keyframe scans to FILE, for `zenloc serve --map FILE`."""
+    with _handled():
+        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+
+        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+            data = _fetch_map(session, robot, timeout)
+        _write_map(path, robot, data)
+
+
+def _fetch_map(session, robot: str, timeout: float) -> bytes:
+    from proto import keys, wire  # noqa: PLC0415
+    from proto.models import ErrorReply  # noqa: PLC0415
+
+    from .errors import ServiceUnavailable  # noqa: PLC0415
+    from .replay import error_from_reply  # noqa: PLC0415
+
+    for reply in session.get(keys.map(robot), timeout=timeout):
+        if reply.ok is None:
+            raise error_from_reply(wire.decode(reply.err.payload.to_bytes(), expected=ErrorReply))
+        return reply.ok.payload.to_bytes()
+    raise ServiceUnavailable(f"no zenloc service answered for robot {robot!r} within {timeout:g} s")
+
+
+def _write_map(path: Path, robot: str, data: bytes) -> None:
+    """Write a map file received from the service, checked whole before it replaces anything."""
+    import os  # noqa: PLC0415
+
+    from .store import read_map  # noqa: PLC0415
+
+    tmp = path.with_name(path.name + ".part")
+    try:
+        tmp.write_bytes(data)
+        m = read_map(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise DataError(f"cannot write {path}: {exc}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    console.print(f"saved {robot}: {len(m.keyframes)} keyframes, {len(m.factors)} factors, "
+                  f"{len(m.scans)} scans -> {path}", highlight=False)
+
+
+@map_app.command("info")
+def map_info(path: Path = typer.Argument(..., metavar="FILE")) -> None:
+    """Summarize a map file."""
+    with _handled():
+        from .store import read_map  # noqa: PLC0415
+
+        m = read_map(_need_file(path, "map file"))
+        kinds: dict[str, int] = {}
+        for f in m.factors:
+            kinds[f.kind] = kinds.get(f.kind, 0) + 1
+        poses = m.poses()
+        lo, hi = (poses[:, :2].min(0), poses[:, :2].max(0)) if len(poses) else (np.zeros(2), np.zeros(2))
+        console.print(f"{path}: robot {m.robot}, {len(m.keyframes)} keyframes, {len(m.scans)} scans, factors "
+                      f"{kinds}, extent x [{lo[0]:.1f}, {hi[0]:.1f}] m, y [{lo[1]:.1f}, {hi[1]:.1f}] m",
+                      highlight=False)
+
+
+@app.command()
+def relocalize(
+    robot: str = typer.Argument(..., help="robot to relocalize (on the service's saved map)"),
+    x: Optional[float] = typer.Option(None, "--x", help="start prior, m (with --y and --theta)"),
+    y: Optional[float] = typer.Option(None, "--y"),
+    theta: Optional[float] = typer.Option(None, "--theta", help="rad"),
+    sigma_xy: float = typer.Option(1.0, "--sigma-xy"),
+    sigma_theta: float = typer.Option(0.35, "--sigma-theta"),
+    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable)"),
+    timeout: float = typer.Option(30.0, "--timeout"),
+) -> None:
+    """Search the saved map for the robot's latest scan (the kidnapped robot)."""
+    with _handled():
+        from proto import keys  # noqa: PLC0415
+        from proto.errors import ValidationFailed  # noqa: PLC0415
+        from proto.models import RelocalizeQuery, RelocalizeResult2D  # noqa: PLC0415
+
+        from .replay import query_one  # noqa: PLC0415
+        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+
+        try:
+            q = RelocalizeQuery(x=x, y=y, theta=theta, sigma_xy=sigma_xy, sigma_theta=sigma_theta)
+        except ValidationError as exc:
+            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        sel = keys.relocalize(robot) + (f"?{q.to_parameters()}" if q.hint else "")
+        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+            r = query_one(session, sel, RelocalizeResult2D, timeout)
+        console.print_json(r.model_dump_json())
+        if not r.success:
+            raise typer.Exit(4)
 
 
 def main() -> None:  # pragma: no cover - console entry point alternative

@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 import time
+from pathlib import Path
 from collections import Counter, deque
 from typing import Callable, Optional
 
@@ -41,17 +42,22 @@ from proto.models import (
     LaserScan2D,
     Odometry2D,
     PoseEstimate2D,
+    RelocalizeResult2D,
     RobotStatus,
     ScanAck,
     ServiceStatus,
     Trajectory2D,
     parse_pose_query,
+    parse_relocalize_query,
 )
 from proto.names import is_valid_name
 
-from .errors import Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
+from .errors import Backpressure, BadInput, DataError, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
 from .odom_buffer import PoseHistory
+from .durable import durable_pipeline
+from .localization import LocalizationConfig, localization_pipeline
 from .pipeline import PipelineConfig, RobotPipeline
+from .store import read_map, stored_robots
 from .session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
 from .workers import LocalBackend, ProcessBackend, WorkerFailed, default_pipeline
 
@@ -81,6 +87,11 @@ class ServiceConfig(BaseModel):
     max_robots: int = Field(DEFAULT_MAX_ROBOTS, ge=1)
     max_input_bytes: int = Field(DEFAULT_MAX_INPUT_BYTES, ge=1024)
     status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
+    data_dir: Optional[str] = Field(None, description="durable store directory: one DIR/<robot>.zlmap per robot, "
+                                                      "written before each scan is acked, resumed on start")
+    map: Optional[str] = Field(None, description="a saved map (zenloc map save): every robot localizes on it, "
+                                                 "frozen, instead of mapping")
+    localization: LocalizationConfig = LocalizationConfig()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -147,7 +158,7 @@ def _robot_chunk(key: str) -> Optional[str]:
 
 #: what the input subscriber listens to; _input_kind sorts it out
 INPUT_ALL = keys.INPUT_ALL
-_OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory"))
+_OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory", "map", "relocalize"))
 
 
 def _input_kind(key: str) -> Optional[str]:
@@ -198,6 +209,9 @@ class _Robot:
         self.counts: Counter = Counter()
         self.errors_by_code: Counter = Counter()
         self.last_stamp: Optional[float] = None
+        self.last_scan_stamp: Optional[float] = None
+        self.restoring = False
+        self.extras: dict = {}  # the backend's status extras from the last scan (loop precision, fix)
 
         self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
         self.latest: Optional[bytes] = None  # encoded PoseEstimate2D, ready to reply
@@ -272,7 +286,13 @@ class _Robot:
                 scans_received=c["scans_received"], scans_processed=c["scans_processed"],
                 scans_rejected=c["scans_rejected"], keyframes=c["keyframes"],
                 loop_closures_accepted=c["loops_accepted"], loop_closures_rejected=c["loops_rejected"],
-                queue_depth=len(self.queue), last_stamp=self.last_stamp,
+                queue_depth=len(self.queue), last_stamp=self.last_stamp, last_scan_stamp=self.last_scan_stamp,
+                restoring=self.restoring, mode=self.extras.get("mode", "mapping"),
+                loop_closures_pending=self.extras.get("loops_pending", 0),
+                loop_precision=self.extras.get("loop_precision"),
+                loop_closures_violated=self.extras.get("loops_violated", 0),
+                localized=self.extras.get("localized", False),
+                relocalizations=self.extras.get("relocalizations", 0),
                 errors_by_code=dict(self.errors_by_code),
             )
 
@@ -371,10 +391,29 @@ class _Robot:
             return
         with self.cond:
             self.counts["scans_processed"] += 1
+            self.last_scan_stamp = msg.stamp
             self.counts["keyframes"] = out["keyframes"]
             self.counts["loops_accepted"] = out["loops_accepted"]
             self.counts["loops_rejected"] = out["loops_rejected"]
+            self.extras = {k: out[k] for k in ("mode", "localized", "relocalizations", "loops_pending",
+                                               "loop_precision", "loops_violated") if k in out}
         self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out["processing_ms"])
+
+    def resume(self) -> None:
+        """On the worker, first thing: take over the counters of a pipeline restored from its store."""
+        try:
+            info = self.backend.summary()
+        except Exception as exc:
+            log.error("robot %s: cannot read its restored state: %s", self.name, exc)
+            return
+        finally:
+            self.restoring = False
+        with self.cond:
+            for k in ("scans_processed", "keyframes", "loops_accepted", "loops_rejected"):
+                self.counts[k] = info[k]
+            self.last_scan_stamp = info["last_scan_stamp"]
+            if info["last_scan_stamp"] is not None:
+                self.last_in["scan"] = max(self.last_in["scan"], info["last_scan_stamp"])
 
     def trajectory(self) -> Trajectory2D:
         stamps, poses = self.backend.trajectory()
@@ -413,7 +452,8 @@ class ZenlocService:
                  max_input_bytes: int = DEFAULT_MAX_INPUT_BYTES, session: zenoh.Session | None = None,
                  pipeline_factory: Callable[[str], RobotPipeline] | None = None,
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
-                 stop_timeout: float = 10.0):
+                 stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
+                 localization_config: LocalizationConfig | None = None):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
@@ -428,7 +468,26 @@ class ZenlocService:
         self.max_input_bytes = max_input_bytes
         self.drain_on_stop = drain_on_stop
         self.stop_timeout = stop_timeout
-        self._pipeline_factory = pipeline_factory or functools.partial(default_pipeline, self.pipeline_config)
+        self.data_dir = data_dir
+        self.map_file = map_file
+        if data_dir is not None and map_file is not None:
+            raise BadInput("--map and --data-dir exclude each other: robots localizing on a frozen map "
+                           "add nothing to it, so there is nothing to store")
+        if map_file is not None:
+            map_info = read_map(map_file)  # fail now, not in each robot's worker
+            if not map_info.keyframes:
+                raise DataError(f"map {map_file} holds no keyframes")
+            log.info("localization mode: map %s (%d keyframes, robot %s)", map_file, len(map_info.keyframes),
+                     map_info.robot)
+        if pipeline_factory is None:
+            if map_file is not None:
+                pipeline_factory = functools.partial(localization_pipeline,
+                                                     localization_config or LocalizationConfig(), str(map_file))
+            elif data_dir is not None:
+                pipeline_factory = functools.partial(durable_pipeline, self.pipeline_config, str(data_dir))
+            else:
+                pipeline_factory = functools.partial(default_pipeline, self.pipeline_config)
+        self._pipeline_factory = pipeline_factory
         self._session = session
         self._owns_session = session is None
         self._lock = threading.Lock()
@@ -471,6 +530,15 @@ class ZenlocService:
         self._running = True
         s = self._session
         try:
+            if self.data_dir is not None:
+                try:
+                    Path(self.data_dir).mkdir(parents=True, exist_ok=True)
+                except OSError as exc:
+                    raise DataError(f"cannot use data directory {self.data_dir}: {exc}") from None
+                for name in stored_robots(self.data_dir):  # every stored robot is back before input flows
+                    robot = self._get_or_create(name)
+                    robot.restoring = True
+                    robot.request(robot.resume)
             # Input first, zenloc/status last: a robot that sees zenloc/status answer
             # knows everything else is declared (declarations travel in order).
             # One subscriber for odometry and scans: zenoh-python runs each callback subscriber
@@ -481,6 +549,8 @@ class ZenlocService:
             self._queryables.append(s.declare_queryable(keys.POSE_QUERY_ALL, self._on_pose_query))
             self._queryables.append(s.declare_queryable(keys.TRAJECTORY_QUERY_ALL, self._on_trajectory_query))
             self._queryables.append(s.declare_queryable(keys.ROBOT_STATUS_ALL, self._on_robot_status_query))
+            self._queryables.append(s.declare_queryable(keys.MAP_QUERY_ALL, self._on_map_query))
+            self._queryables.append(s.declare_queryable(keys.RELOCALIZE_QUERY_ALL, self._on_relocalize_query))
             self._queryables.append(s.declare_queryable(keys.status(), self._on_status_query))
         except BaseException:
             self.stop()
@@ -548,10 +618,17 @@ class ZenlocService:
         if not status.robots:
             log.info("up %.0f s, no robots yet%s", status.uptime_s, self._unattributed_text())
         for r in status.robots:
+            if r.mode == "localization":
+                state = f"localization ({'localized' if r.localized else 'NOT localized'}, " \
+                        f"{r.relocalizations} relocalizations)"
+            else:
+                precision = "-" if r.loop_precision is None else f"{100 * r.loop_precision:.1f} %"
+                state = (f"{r.keyframes} keyframes, loops {r.loop_closures_accepted} accepted / "
+                         f"{r.loop_closures_rejected} rejected / {r.loop_closures_pending} pending, "
+                         f"precision {precision}")
             log.info("robot %s: odom %d (%d rejected), scans %d processed / %d received (%d rejected), "
-                     "%d keyframes, loops %d/%d, queue %d%s", r.name, r.odom_received, r.odom_rejected,
-                     r.scans_processed, r.scans_received, r.scans_rejected, r.keyframes,
-                     r.loop_closures_accepted, r.loop_closures_rejected, r.queue_depth,
+                     "%s, queue %d%s", r.name, r.odom_received, r.odom_rejected,
+                     r.scans_processed, r.scans_received, r.scans_rejected, state, r.queue_depth,
                      f", errors {r.errors_by_code}" if r.errors_by_code else "")
         if status.robots and self.unattributed:
             log.info("%s", self._unattributed_text().strip(", "))
@@ -737,43 +814,77 @@ class ZenlocService:
             query.drop()
 
     def _on_trajectory_query(self, query: zenoh.Query) -> None:
+        targets = self._worker_targets(query, keys.trajectory)
+        if targets is not None:
+            self._answer_on_workers(query, targets, lambda robot: wire.encode(robot.trajectory()))
+
+    def _on_map_query(self, query: zenoh.Query) -> None:
+        """zenloc/<robot>/map: the robot's map as a zenloc map file (SQLite bytes)."""
+        targets = self._worker_targets(query, keys.map)
+        if targets is not None:
+            self._answer_on_workers(query, targets, lambda robot: robot.backend.map_bytes())
+
+    def _worker_targets(self, query: zenoh.Query, key_of: Callable[[str], str]):
+        """The robots a parameterless worker query addresses; None when it was answered with an error."""
         try:
             _check_no_parameters(query)
-            targets, _ = self._targets(query, keys.trajectory)
+            return self._targets(query, key_of)[0]
+        except Exception as exc:
+            self._query_failed(query, exc)
+            query.drop()
+            return None
+
+    def _on_relocalize_query(self, query: zenoh.Query) -> None:
+        try:
+            req = parse_relocalize_query(str(query.parameters))
+            targets, _ = self._targets(query, keys.relocalize)
         except Exception as exc:
             self._query_failed(query, exc)
             query.drop()
             return
+
+        def answer(robot: _Robot) -> bytes:
+            r = robot.backend.relocalize(req.hint, req.sigma_xy, req.sigma_theta)
+            pose = _estimate(r["stamp"], r["pose"], r["covariance"], "relocalize") if r["success"] else None
+            log.info("robot %s: relocalization %s in %.2f s (%s)", robot.name,
+                     "succeeded" if r["success"] else "failed", r["seconds"], r["reason"])
+            return wire.encode(RelocalizeResult2D(success=r["success"], pose=pose, score=max(0.0, r["score"]),
+                                                  confidence=min(1.0, max(0.0, r["confidence"])),
+                                                  reason=r["reason"][:2000], seconds=r["seconds"],
+                                                  candidates=r["candidates"]))
+
+        self._answer_on_workers(query, targets, answer)
+
+    def _answer_on_workers(self, query: zenoh.Query, targets, make: Callable[[_Robot], bytes]) -> None:
+        """Reply to ``query`` from each target robot's worker (it owns the pipeline), between two
+        of its messages; the query is finalized (dropped) once every addressed robot replied."""
         if not targets:
             query.drop()
             return
-        # The worker owns the pipeline; it answers between two messages. The
-        # query is finalized (dropped) once every addressed robot has replied.
         remaining = [len(targets)]
         lock = threading.Lock()
 
+        def done() -> None:
+            with lock:
+                remaining[0] -= 1
+                last = remaining[0] == 0
+            if last:
+                query.drop()
+
         def answer(robot: _Robot, key: str) -> None:
             try:
-                query.reply(key, wire.encode(robot.trajectory()))
+                query.reply(key, make(robot))
             except Exception as exc:
                 self._query_failed(query, exc)
             finally:
-                with lock:
-                    remaining[0] -= 1
-                    last = remaining[0] == 0
-                if last:
-                    query.drop()
+                done()
 
         for robot, key in targets:
             try:
                 robot.request(lambda r=robot, k=key: answer(r, k))
             except ZenlocError as exc:
                 self._reply_error(query, exc)
-                with lock:
-                    remaining[0] -= 1
-                    last = remaining[0] == 0
-                if last:
-                    query.drop()
+                done()
 
     def _on_robot_status_query(self, query: zenoh.Query) -> None:
         try:

@@ -210,8 +210,12 @@ def test_run_on_a_synthetic_log(tmp_path):
     write_relations(rel, [(stamps[k], stamps[k + 4], 0.2, 0.0, 0.0) for k in range(0, 20, 2)])
     out, traj = tmp_path / "figures.json", tmp_path / "traj.tum"
     res = invoke("run", log, "--relations", rel, "--trajectory-out", traj, "--json", out, "--probe-latency",
-                 "--no-progress")
+                 "--no-progress", "--map-out", tmp_path / "corridor.zlmap")
     assert res.exit_code == 0, res.stderr + res.stdout
+    from service.store import read_map
+    saved = read_map(tmp_path / "corridor.zlmap")
+    assert len(saved.scans) == 25 and len(saved.keyframes) >= 2 and "saved corridor" in res.stdout
+    assert invoke("map", "info", tmp_path / "corridor.zlmap").exit_code == 0
     figures = json.loads(out.read_text())
     assert (figures["scans_total"], figures["scans_acked"], figures["scans_refused"]) == (25, 25, 0)
     assert figures["odom_sent"] == 25 and figures["errors"] == {}
@@ -224,3 +228,36 @@ def test_run_on_a_synthetic_log(tmp_path):
     st, _ = read_tum(traj)
     np.testing.assert_allclose(st, stamps, atol=1e-6)  # one row per scan, stamps as written
     assert "zenloc" in res.stdout and "odometry alone" in res.stdout
+
+
+# --------------------------------------------------------------------------- maps
+
+
+def test_map_commands_refuse_what_is_not_a_map(tmp_path):
+    bad = tmp_path / "bad.zlmap"
+    bad.write_bytes(b"\0" * 4096)
+    res = invoke("map", "info", bad)
+    assert res.exit_code == 6 and "not a zenloc map" in res.output
+    assert invoke("map", "info", tmp_path / "missing.zlmap").exit_code == 6
+    assert invoke("serve", "--map", tmp_path / "missing.zlmap", "--listen", f"tcp/127.0.0.1:{free_port()}").exit_code == 6
+    res = invoke("serve", "--map", bad, "--listen", f"tcp/127.0.0.1:{free_port()}", "--no-scouting")
+    assert res.exit_code == 6
+
+
+def test_map_and_data_dir_exclude_each_other(tmp_path):
+    from service.store import SQLiteStore
+
+    m = tmp_path / "m.zlmap"
+    with SQLiteStore(m, "r"):
+        pass
+    res = invoke("serve", "--map", m, "--data-dir", tmp_path / "d", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                 "--no-scouting")
+    assert res.exit_code == 2 and "exclude each other" in res.output
+
+
+def test_map_save_and_relocalize_without_a_service_are_unavailable(tmp_path):
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    assert invoke("map", "save", "r1", tmp_path / "m.zlmap", "--connect", ep, "--timeout", "1").exit_code == 5
+    assert invoke("relocalize", "r1", "--connect", ep, "--timeout", "1").exit_code == 5
+    assert not (tmp_path / "m.zlmap").exists()
+    assert invoke("relocalize", "r1", "--x", "1", "--connect", ep).exit_code == 2  # x without y, theta

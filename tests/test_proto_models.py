@@ -410,3 +410,17 @@ def test_pose_query_to_parameters_round_trip():
     q = PoseQuery(stamp=976052883.0812345)
     assert parse_pose_query(q.to_parameters()) == q
     assert PoseQuery().to_parameters() == ""
+
+
+def test_relocalize_query_is_strict():
+    from proto.errors import ValidationFailed
+    from proto.models import parse_relocalize_query
+
+    assert parse_relocalize_query("").hint is None
+    q = parse_relocalize_query("x=1.5;y=-2;theta=0.1;sigma_xy=0.5")
+    assert q.hint == (1.5, -2.0, 0.1) and q.sigma_xy == 0.5
+    assert parse_relocalize_query(q.to_parameters()) == q
+    for bad in ("x=1", "x=1;y=2", "x=nan;y=0;theta=0", "x=1;y=2;theta=3;sigma_xy=-1", "z=1", "x=1;x=2;y=0;theta=0",
+                "x=;y=0;theta=0", "sigma_theta=inf"):
+        with pytest.raises(ValidationFailed):
+            parse_relocalize_query(bad)

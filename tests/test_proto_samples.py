@@ -11,6 +11,8 @@ from proto import (
     Pose2D,
     PoseEstimate2D,
     PoseQuery,
+    RelocalizeQuery,
+    RelocalizeResult2D,
     RobotStatus,
     ScanAck,
     ServiceStatus,
@@ -71,6 +73,13 @@ def samples() -> dict[str, object]:
         "service_status_empty": ServiceStatus(version="0.1.0", uptime_s=0.0),
         "pose_query": PoseQuery(stamp=976052883.08),
         "pose_query_latest": PoseQuery(),
+        "relocalize_query": RelocalizeQuery(x=1.0, y=-2.0, theta=0.5, sigma_xy=0.5, sigma_theta=0.2),
+        "relocalize_query_map": RelocalizeQuery(),
+        "relocalize_found": RelocalizeResult2D(success=True, pose=pose_estimate(source="relocalize"), score=0.8,
+                                               confidence=0.4, reason="ok", seconds=0.7, candidates=3),
+        "relocalize_failed": RelocalizeResult2D(success=False, score=0.2, confidence=0.0,
+                                                reason="no hypothesis fits", seconds=1.2),
+        "robot_status_restoring": RobotStatus(name="r1", restoring=True, last_scan_stamp=10.0),
     }
 
 
