@@ -22,7 +22,12 @@ class GraphConfig(BaseModel):
     # Below this a variable keeps its linearization point. 0.01 left the full Intel
     # graph 3.3 mm / 0.026 deg from its batch optimum, 0.0002 leaves 0.012 mm / 0.0002 deg
     # for 8 % more time per scan (benchmarks/offline_pipeline.py intel --batch-check).
-    relinearize_threshold: float = Field(2e-4, gt=0)
+    # With loops batched (RobotPipeline.loop_batch) the update after each batch relinearizes
+    # what the loops moved: the backend's p99 on full Intel is 48-55 ms from 2e-4, 51 ms
+    # from 5e-4, 40-44 ms from 1e-3 (benchmarks/bench_backend.py). poses(fresh=True)
+    # settles the estimate; from 1e-3 it is then 0.09 mm / 0.0014 deg from the batch
+    # optimum on Intel, 1.2 mm / 0.008 deg on FR079 (5e-4: 0.07 mm, 0.44 mm).
+    relinearize_threshold: float = Field(1e-3, gt=0)
     relinearize_skip: int = Field(1, ge=1)
     loop_kernel: str = Field("huber", pattern="^(cauchy|huber)$")
     loop_kernel_width: float = Field(3.0, gt=0, description="in standard deviations")
@@ -92,6 +97,7 @@ class PoseGraph2D:
         self._index: dict[int, int] = {}   # id(factor) -> iSAM2 factor index (remove_factors)
         self.removed: list[RelativePoseFactor] = []   # factors taken out again (still in self.factors)
         self._removed: set[int] = set()
+        self._unsettled = False   # loops added since the estimate last converged (settle)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -112,6 +118,7 @@ class PoseGraph2D:
         loops = any(f.kind == "loop" for f in factors)
         for _ in range(self.config.loop_extra_updates if loops else 0):
             self.isam.update()
+        self._unsettled = self._unsettled or loops or any(f.robust for f in factors)
         self._row[key] = len(self.keys)
         self.keys.append(key)
         self.stamps[key] = stamp
@@ -130,6 +137,7 @@ class PoseGraph2D:
         if any(f.kind == "loop" for f in factors):
             for _ in range(self.config.loop_extra_updates):
                 self.isam.update()
+            self._unsettled = True
         self._refresh()
 
     def _track(self, result, offset: int, factors) -> None:
@@ -154,6 +162,7 @@ class PoseGraph2D:
         # removed ones are listed beside it.
         self.removed.extend(gone)
         self._removed.update(ids)
+        self._unsettled = True
         self._refresh()
         return len(ids)
 
@@ -180,10 +189,34 @@ class PoseGraph2D:
         return self._poses[self._row[key]].copy()
 
     def poses(self, fresh: bool = True) -> np.ndarray:
-        """All keyframe poses, row i for keys[i]."""
+        """All keyframe poses, row i for keys[i]. fresh: the converged estimate (after loops,
+        the iterations the per-keyframe updates leave to later are run now: reading the
+        whole estimate is O(N) anyway, and rarer than keyframes)."""
+        if fresh and self._unsettled:
+            self.settle()
         if fresh and self._stale:
             self._refresh()
         return self._poses
+
+    def settle(self, max_updates: int = 5, tol: float = 1e-6) -> int:
+        """Iterate iSAM2 (updates without new factors) until the estimate moves less than
+        ``tol`` (m or rad); returns the updates run."""
+        before = gtsam.utilities.extractPose2(self.isam.calculateEstimate()) if self.keys else None
+        n = 0
+        while before is not None and n < max_updates:
+            self.isam.update()
+            n += 1
+            after = gtsam.utilities.extractPose2(self.isam.calculateEstimate())
+            step = np.abs(after - before)
+            step[:, 2] = np.abs((step[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+            before = after
+            if step.max() < tol:
+                break
+        if before is not None:
+            self._poses = before
+        self._stale = False
+        self._unsettled = False
+        return n
 
     def batch_poses(self) -> np.ndarray:
         """The same graph (every factor iSAM2 holds) optimized in one batch by
@@ -220,7 +253,9 @@ class PoseGraph2D:
         chosen = [f for f in self.factors if f.kind == kind and id(f) not in self._removed]
         if not chosen:
             return np.zeros((0, 3)), chosen
-        poses = self.poses()
+        if self._stale:
+            self._refresh()
+        poses = self._poses
         a = poses[[self._row[f.from_key] for f in chosen]]
         b = poses[[self._row[f.to_key] for f in chosen]]
         return between(np.array([f.delta for f in chosen]), between(a, b)), chosen

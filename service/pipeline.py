@@ -205,7 +205,8 @@ class RobotPipeline(OdometryFusion):
                 rec = self.keyframes[j]
                 f = self._neighbours.match(rec.key, rec.scan, kf.key, kf.scan, between(poses[j], initial))
                 if f is not None:
-                    factors.append(f)
+                    # to an older keyframe, so for iSAM2 like a loop: batched with the loops
+                    book.queued.append(f)
                     book.neighbour_factors += 1
         t1 = time.perf_counter()
         self.keyframes.append(_KeyframeRecord(kf.key, kf.scan, odom_pose.copy()))
@@ -216,9 +217,10 @@ class RobotPipeline(OdometryFusion):
             book.queued.extend(loops)
             accepted = len(loops)
         t2, c2 = time.perf_counter(), time.thread_time()
-        # One iSAM2 update for the keyframe, its chain link, its neighbours and, every
-        # loop_batch keyframes, the loops found since: a loop re-eliminates the Bayes tree
-        # from its old end to the root, and several loops share most of that path.
+        # One iSAM2 update for the keyframe, its chain link and, every loop_batch keyframes,
+        # the loops and neighbour factors found since: each re-eliminates the Bayes tree from
+        # its old end to the root, and several share most of that path (full Intel: backend
+        # p99 60 ms with neighbours unbatched, see benchmarks/bench_backend.py).
         if book.queued and len(self.keyframes) % self.config.loop_batch == 0:
             factors.extend(book.queued)
             book.queued = []
@@ -230,7 +232,7 @@ class RobotPipeline(OdometryFusion):
             err, loops = self.graph.residuals("loop")
             out = tls_outliers(err, loops, cc.audit_chi2)
             if out:
-                self.graph.remove_factors(out)
+                self.graph.remove_factors(out, iterations=self.config.graph.loop_extra_updates)
                 book.removed += len(out)
                 self._anchor_cov = self.graph.marginal_covariance(kf.key)
         t3, c3 = time.perf_counter(), time.thread_time()
@@ -342,7 +344,7 @@ class RobotPipeline(OdometryFusion):
             "precision": float(ok.mean()) if len(ok) else None,
             "violated": int((~ok).sum()),
             "in_graph": len(trans),
-            "queued": len(book.queued),          # accepted, waiting for the next batched update
+            "queued": sum(f.kind == "loop" for f in book.queued),   # accepted, waiting for the next batched update
             "removed": book.removed,             # taken out again by the periodic TLS check
             "verified": book.verified,
             "gated": book.gated,

@@ -76,7 +76,7 @@ def test_intel_with_neighbour_factors_is_the_batch_optimum(intel_300, data_dir):
     assert pipe.config.neighbours.enabled and pipe.config.neighbours.min_gap == 2
     # Every keyframe but a few has neighbours beside its anchor.
     assert report["neighbour_factors"] > len(pipe.graph)
-    assert sum(f.source == "lu-milios" for f in pipe.graph.factors) == report["neighbour_factors"]
+    assert sum(f.source == "lu-milios" for f in pipe.graph.factors + pipe._book.queued) == report["neighbour_factors"]
     inc, batch = pipe.graph.poses(fresh=True), pipe.graph.batch_poses()
     d = inc - batch
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
