@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from frontends.loop_closure import NeighbourMatcher
 from frontends.scan2d import make_scan_points
+from graph.loops import LoopBook
 
 from .pipeline import PipelineConfig, RobotPipeline, _KeyframeRecord
 from .store import KeyframeRow, ScanBatch, ScanRow, SQLiteStore, StoredMap, robot_store_path
@@ -32,6 +34,7 @@ class PipelineJournal:
         self.factors = len(pipe.graph.factors)
         self.removed = len(pipe.graph.removed)
         self.scans = len(pipe.graph.scans)
+        self.queued: tuple = tuple(id(f) for f in _queue(pipe))
 
     def __call__(self, pipe: RobotPipeline) -> None:
         g, fe = pipe.graph, pipe.frontend
@@ -43,13 +46,23 @@ class PipelineJournal:
         row = ScanRow(s.stamps[i], s.anchors[i], s.relative[i], fe._last_local, fe._last_odom)
         # factors are append-only in the graph (removed ones stay listed), so a position is an id
         removed = [_position(g.factors, f) for f in g.removed[self.removed:]]
+        queue = _queue(pipe)
+        queued = tuple(id(f) for f in queue)
         batch = ScanBatch(row, new_kfs, g.factors[self.factors:], self.factors, removed,
-                          {"loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected})
+                          {"loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected},
+                          list(queue) if queued != self.queued else None)
         self.store.append(batch)
+        self.queued = queued
         self.keyframes = len(pipe.keyframes)
         self.factors = len(g.factors)
         self.removed = len(g.removed)
         self.scans = len(s)
+
+
+def _queue(pipe: RobotPipeline) -> list:
+    """Accepted factors (loops, Lu-Milios links) the graph takes at its next batched update."""
+    book = pipe.__dict__.get("_book")
+    return list(book.queued) if book is not None else []
 
 
 def _position(factors: list, f) -> int:
@@ -79,6 +92,10 @@ def restore(pipe: RobotPipeline, stored: StoredMap) -> None:
     pipe.frontend.restore([(k.key, k.stamp, k.local_pose, k.points) for k in kfs],
                           keys[-1] + 1, last.local_pose, last.odom)
     pipe._anchor_cov = pipe.graph.marginal_covariance(keys[-1])
+    # the loop search's book, as _insert_keyframe would make it, with the stored queue
+    book = pipe._book = LoopBook(queued=list(stored.queued))
+    pipe._neighbours = NeighbourMatcher(pipe.config.neighbours)
+    book.marginals = [pipe.graph.marginal_covariance(k) for k in keys]
     pipe._last_scan_stamp = last.stamp
     pipe.loops_accepted = int(stored.meta.get("loops_accepted", 0))
     pipe.loops_rejected = int(stored.meta.get("loops_rejected", 0))

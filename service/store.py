@@ -47,6 +47,11 @@ CREATE TABLE IF NOT EXISTS factors (
     robust INTEGER NOT NULL,
     removed INTEGER NOT NULL DEFAULT 0  -- taken out again (a loop closure the TLS check rejected)
 );
+CREATE TABLE IF NOT EXISTS queued (  -- accepted factors waiting for the graph's next batched update
+    pos INTEGER PRIMARY KEY, from_key INTEGER NOT NULL, to_key INTEGER NOT NULL,
+    delta BLOB NOT NULL, covariance BLOB NOT NULL, kind TEXT NOT NULL, source TEXT NOT NULL,
+    robust INTEGER NOT NULL
+);
 CREATE TABLE IF NOT EXISTS scans (
     id INTEGER PRIMARY KEY, stamp REAL NOT NULL, anchor INTEGER NOT NULL,
     relative BLOB NOT NULL, local_pose BLOB NOT NULL, odom BLOB NOT NULL
@@ -91,6 +96,7 @@ class ScanBatch:
     first_factor: int = 0                 # position of factors[0] in the graph's factor list
     removed: list[int] = field(default_factory=list)   # positions of factors taken out
     meta: dict[str, object] = field(default_factory=dict)
+    queued: Optional[list[RelativePoseFactor]] = None   # the whole queue, when it changed
 
 
 @dataclass
@@ -101,6 +107,7 @@ class StoredMap:
     scans: list[ScanRow]
     meta: dict[str, object]
     removed: set[int] = field(default_factory=set)   # positions in factors taken out again
+    queued: list[RelativePoseFactor] = field(default_factory=list)
 
     @property
     def last_scan_stamp(self) -> Optional[float]:
@@ -183,6 +190,10 @@ class SQLiteStore:
                                                 for i, f in enumerate(batch.factors)])
             if batch.removed:
                 db.executemany("UPDATE factors SET removed = 1 WHERE id = ?", [(int(i),) for i in batch.removed])
+            if batch.queued is not None:
+                db.execute("DELETE FROM queued")
+                db.executemany("INSERT INTO queued VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                               [(i, *_factor_row(f)) for i, f in enumerate(batch.queued)])
             s = batch.scan
             db.execute("INSERT INTO scans (stamp, anchor, relative, local_pose, odom) VALUES (?, ?, ?, ?, ?)",
                        (s.stamp, s.anchor, _blob(s.relative), _blob(s.local_pose), _blob(s.odom)))
@@ -228,6 +239,9 @@ class SQLiteStore:
         factors = [RelativePoseFactor(a, b, _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
                    for _, a, b, d, c, kind, src, r, _ in rows]
         removed = {i for i, *_, gone in rows if gone}
+        queued = [RelativePoseFactor(a, b, _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
+                  for a, b, d, c, kind, src, r in db.execute(
+                      "SELECT from_key, to_key, delta, covariance, kind, source, robust FROM queued ORDER BY pos")]
         scans = [ScanRow(t, a, _array(r, 3), _array(lp, 3), _array(o, 3))
                  for t, a, r, lp, o in db.execute(
                      "SELECT stamp, anchor, relative, local_pose, odom FROM scans ORDER BY id")]
@@ -240,10 +254,10 @@ class SQLiteStore:
             except ValueError:
                 meta[name] = value
         known = {k.key for k in kfs}
-        bad = [f for f in factors if f.from_key not in known or f.to_key not in known]
+        bad = [f for f in factors + queued if f.from_key not in known or f.to_key not in known]
         if bad or any(s.anchor not in known for s in scans):
             raise DataError(f"{self.path}: factors or scans refer to keyframes it does not hold")
-        return StoredMap(self.robot, kfs, factors, scans, meta, removed)
+        return StoredMap(self.robot, kfs, factors, scans, meta, removed, queued)
 
     def close(self) -> None:
         db = getattr(self, "db", None)

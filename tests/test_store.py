@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from frontends.factors import RelativePoseFactor
-from frontends.scan2d import ranges_to_points
-from service.carmen import OdomRecord
+from service.carmen import OdomRecord, feed
 from service.durable import durable_pipeline, snapshot
 from service.errors import DataError, ServiceUnavailable
 from service.metrics import load_relations, relation_error
@@ -70,12 +69,8 @@ def test_not_a_map(tmp_path):
 
 
 def _feed(pipe, records):
-    for r in records:
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pipe.add_scan(r.stamp, ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max,
-                                                    r.mount, pipe.config.laser.max_range), r.odom)
+    for _ in feed(pipe, records):
+        pass
 
 
 @pytest.mark.realdata
@@ -92,8 +87,10 @@ def test_restart_in_the_middle_resumes_the_same_map(tmp_path, intel_head, data_d
     stored = read_map(robot_store_path(tmp_path / "b", "intel"))
     assert (len(stored.keyframes), len(stored.factors), len(stored.scans)) == (n_kf, n_f, n_s)
 
+    queued = [(f.from_key, f.to_key, f.kind) for f in first._book.queued]  # accepted, not yet in the graph
     second = durable_pipeline(cfg, str(tmp_path / "b"), "intel")
     assert len(second.keyframes) == n_kf and len(second.graph.scans) == n_s
+    assert [(f.from_key, f.to_key, f.kind) for f in second._book.queued] == queued
     np.testing.assert_allclose(second.graph.poses(), first.graph.poses(), atol=1e-3)
     last_scan = stored.last_scan_stamp
     _feed(second, [r for r in records[cut:] if r.stamp > last_scan])
