@@ -27,10 +27,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from frontends.scan2d import ranges_to_points  # noqa: E402
 from frontends.se2 import between, compose, inverse  # noqa: E402
 from report import print_table  # noqa: E402
-from service.carmen import OdomRecord, read_carmen  # noqa: E402
+from service.carmen import feed, read_carmen  # noqa: E402
 from service.metrics import load_relations, relation_error  # noqa: E402
 from service.pipeline import PipelineConfig, RobotPipeline  # noqa: E402
 
@@ -43,15 +42,9 @@ def run(name: str, seconds: float | None, config: dict):
     pipe = RobotPipeline(name, PipelineConfig(**config))
     written, stamps = [], []
     t = time.perf_counter()
-    for r in log.records:
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
-                                   pipe.config.laser.max_range)
-            pipe.add_scan(r.stamp, pts, r.odom)
-            written.append(r.stamp_written)
-            stamps.append(r.stamp)
+    for r, _, _ in feed(pipe, log.records):
+        written.append(r.stamp_written)
+        stamps.append(r.stamp)
     wall = time.perf_counter() - t
     return log, pipe, np.asarray(written), np.asarray(stamps), wall
 

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from frontends.scan2d import ranges_to_points  # noqa: E402
 from frontends.se2 import between, compose, tangent_error  # noqa: E402
-from service.carmen import OdomRecord, read_carmen  # noqa: E402
+from service.carmen import OdomRecord, feed, read_carmen  # noqa: E402
 from service.durable import snapshot  # noqa: E402
 from service.localization import LocalizationConfig, LocalizationPipeline  # noqa: E402
 from service.metrics import load_relations, relation_error  # noqa: E402
@@ -48,13 +48,7 @@ def _points(r, max_range):
 def build_map(log, path: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     """Map ``log`` with the full pipeline, save it to ``path``; (path, written stamps, poses)."""
     pipe = RobotPipeline(Path(path).stem)
-    written = []
-    for r in log.records:
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pipe.add_scan(r.stamp, _points(r, pipe.config.laser.max_range), r.odom)
-            written.append(r.stamp_written)
+    written = [r.stamp_written for r, _, _ in feed(pipe, log.records)]
     _, poses = pipe.trajectory()
     path = Path(path)
     if path.exists():

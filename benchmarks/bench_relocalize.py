@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from frontends.scan2d import ranges_to_points  # noqa: E402
 from frontends.se2 import between, compose, wrap  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
@@ -38,21 +37,15 @@ def build_map(log_name: str, seconds: float | None = None, rebuild: bool = False
     if path.exists() and not rebuild:
         z = np.load(path)
         return _unpack(z)
-    from service.carmen import OdomRecord, read_carmen
+    from service.carmen import feed, read_carmen
     from service.pipeline import RobotPipeline
     log = read_carmen(DATA / f"{log_name}.clf.bz2", max_seconds=seconds)
     pipe = RobotPipeline("reloc")
     scan_pts, is_kf = [], []
     t = time.perf_counter()
-    for r in log.records:
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
-                                   pipe.config.laser.max_range)
-            out = pipe.add_scan(r.stamp, pts, r.odom)
-            scan_pts.append(pts.astype(np.float32))
-            is_kf.append(out.keyframe is not None)
+    for _, pts, out in feed(pipe, log.records):
+        scan_pts.append(pts.astype(np.float32))
+        is_kf.append(out.keyframe is not None)
     stamps, traj = pipe.trajectory()
     poses = np.asarray(pipe.graph.poses(), float)
     kf_scans = [k.scan.points.astype(np.float32) for k in pipe.keyframes]

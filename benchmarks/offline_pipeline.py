@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from frontends.scan2d import ranges_to_points  # noqa: E402
-from service.carmen import OdomRecord, read_carmen  # noqa: E402
+from service.carmen import feed, read_carmen  # noqa: E402
 from service.metrics import load_relations, relation_error  # noqa: E402
 from service.pipeline import RobotPipeline  # noqa: E402
 
@@ -33,14 +32,8 @@ import json as _json  # noqa: E402
 pipe = RobotPipeline("bench", PipelineConfig(**_json.loads(args.config)))
 written = []
 t = time.perf_counter()
-for r in log.records:
-    if isinstance(r, OdomRecord):
-        pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-    else:
-        pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
-                               pipe.config.laser.max_range)
-        pipe.add_scan(r.stamp, pts, r.odom)
-        written.append(r.stamp_written)
+for r, _, _ in feed(pipe, log.records):
+    written.append(r.stamp_written)
 dt = time.perf_counter() - t
 _, poses = pipe.trajectory()
 st = np.asarray(written)

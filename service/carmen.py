@@ -226,3 +226,20 @@ def read_carmen(path: str | Path, max_seconds: float | None = None) -> CarmenLog
 
 def iter_scans(log: CarmenLog) -> Iterator[ScanRecord]:
     return (r for r in log.records if isinstance(r, ScanRecord))
+
+
+def feed(pipe, records, until: float | None = None) -> Iterator[tuple[ScanRecord, np.ndarray, object]]:
+    """Drive a pipeline (RobotPipeline, LocalizationPipeline) with log records, transport-free:
+    odometry as it comes, each scan as points; yields (record, points, outcome) per scan.
+    ``until``: stop at the first record after this stamp."""
+    from frontends.scan2d import ranges_to_points  # noqa: PLC0415 (the reader itself needs no frontend)
+
+    max_range = pipe.config.laser.max_range
+    for r in records:
+        if until is not None and r.stamp > until:
+            return
+        if isinstance(r, OdomRecord):
+            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+            continue
+        pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount, max_range)
+        yield r, pts, pipe.add_scan(r.stamp, pts, r.odom)

@@ -686,7 +686,6 @@ def relocalize(
     """Search the saved map for the robot's latest scan (the kidnapped robot)."""
     with _handled():
         from proto import keys  # noqa: PLC0415
-        from proto.errors import ValidationFailed  # noqa: PLC0415
         from proto.models import RelocalizeQuery, RelocalizeResult2D  # noqa: PLC0415
 
         from .replay import query_one  # noqa: PLC0415

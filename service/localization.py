@@ -31,7 +31,7 @@ from frontends.se2 import adjoint, compose, inverse, tangent_error, tangent_to_w
 from graph.fuser import FuserConfig, PoseFuser
 from graph.window import SlidingWindow2D, WindowConfig
 
-from .errors import NotReady, TimeBackwards
+from .errors import NotReady
 from .odom_buffer import PoseHistory
 from .pipeline import OdometryFusion, ScanOutcome
 from .store import StoredMap, read_map
@@ -99,15 +99,7 @@ class LocalizationPipeline(OdometryFusion):
     # -- scans -------------------------------------------------------------------------------
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> ScanOutcome:
         t0 = time.perf_counter()
-        if stamp < self._last_scan_stamp:
-            raise TimeBackwards(f"scan stamp {stamp:.6f} is before the previous {self._last_scan_stamp:.6f}")
-        if odom_pose is None:
-            odom_pose = self.odometry_at(stamp)
-            if odom_pose is None:
-                if not len(self.odometry):
-                    raise NotReady("no odometry received yet; a scan needs odometry at its stamp")
-                odom_pose = self.odometry.latest[1]
-        odom_pose = np.asarray(odom_pose, float)
+        odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(points, odom_pose, stamp)
         self._last_scan_stamp = stamp
         self._last_points = points

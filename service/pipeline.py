@@ -78,7 +78,7 @@ class OdometryFusion:
 
     Shared by the mapping pipeline and the localization one (service/localization.py);
     the class using it owns ``fuser``, ``odometry``, ``fused`` (PoseHistory),
-    ``_last_odom_stamp``, ``odom_processed`` and ``_global_cov`` (the graph's part of the
+    ``_last_odom_stamp``, ``_last_scan_stamp``, ``odom_processed`` and ``_global_cov`` (the graph's part of the
     published covariance, map frame).
     """
 
@@ -102,6 +102,18 @@ class OdometryFusion:
     def odometry_at(self, stamp: float) -> np.ndarray | None:
         found = self.odometry.at(stamp)
         return None if found is None else found[0]
+
+    def _scan_odometry(self, stamp: float, odom_pose) -> np.ndarray:
+        """A scan's odometry pose (its own, or the stream's at its stamp); refuses time going back."""
+        if stamp < self._last_scan_stamp:
+            raise TimeBackwards(f"scan stamp {stamp:.6f} is before the previous {self._last_scan_stamp:.6f}")
+        if odom_pose is None:
+            odom_pose = self.odometry_at(stamp)
+            if odom_pose is None:
+                if not len(self.odometry):
+                    raise NotReady("no odometry received yet; a scan needs odometry at its stamp")
+                odom_pose = self.odometry.latest[1]  # newer than all odometry: hold the last
+        return np.asarray(odom_pose, float)
 
 
 class RobotPipeline(OdometryFusion):
@@ -133,15 +145,7 @@ class RobotPipeline(OdometryFusion):
     # -- scans: the local match, the graph, the loops, the correction ------------------------
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> ScanOutcome:
         t0 = time.perf_counter()
-        if stamp < self._last_scan_stamp:
-            raise TimeBackwards(f"scan stamp {stamp:.6f} is before the previous {self._last_scan_stamp:.6f}")
-        if odom_pose is None:
-            odom_pose = self.odometry_at(stamp)
-            if odom_pose is None:
-                if not len(self.odometry):
-                    raise NotReady("no odometry received yet; a scan needs odometry at its stamp")
-                odom_pose = self.odometry.latest[1]  # newer than all odometry: hold the last
-        odom_pose = np.asarray(odom_pose, float)
+        odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(points, odom_pose, stamp)
         self._last_scan_stamp = stamp
         accepted = rejected = 0

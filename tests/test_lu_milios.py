@@ -7,7 +7,7 @@ import pytest
 from frontends.loop_closure import NeighbourConfig, NeighbourMatcher
 from frontends.scan2d import make_scan_points, ranges_to_points
 from frontends.se2 import between
-from service.carmen import OdomRecord
+from service.carmen import feed
 from service.metrics import load_relations, relation_error
 from service.pipeline import PipelineConfig, RobotPipeline
 from tests.sim2d import box_room, cast
@@ -55,17 +55,7 @@ def intel_300(intel_head):
     # Every overlapping pair, the local map's too (min_gap 2: the default, 15, adds few in
     # the first 300 s; tests/test_pipeline_realdata.py checks the default on 400 s).
     pipe = RobotPipeline("intel", PipelineConfig(neighbours=NeighbourConfig(min_gap=2)))
-    end = intel_head.records[0].stamp + 300.0
-    written = []
-    for r in intel_head.records:
-        if r.stamp > end:
-            break
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pipe.add_scan(r.stamp, ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max,
-                                                    r.mount, pipe.config.laser.max_range), r.odom)
-            written.append(r.stamp_written)
+    written = [r.stamp_written for r, _, _ in feed(pipe, intel_head.records, until=intel_head.records[0].stamp + 300.0)]
     return pipe, np.asarray(written)
 
 

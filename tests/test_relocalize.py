@@ -147,23 +147,14 @@ def test_config_is_strict():
 @pytest.mark.realdata
 def test_intel_head_relocalizes_in_its_own_map(intel_head):
     """The offline pipeline's map of Intel's first 200 s; scans that were not keyframes, no prior."""
-    from frontends.scan2d import ranges_to_points
-    from service.carmen import OdomRecord
+    from service.carmen import feed
     from service.pipeline import RobotPipeline
 
     pipe = RobotPipeline("intel")
-    end = intel_head.records[0].stamp + 200.0
     scans, keyframe = [], []
-    for r in intel_head.records:
-        if r.stamp > end:
-            break
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-        else:
-            pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount,
-                                   pipe.config.laser.max_range)
-            keyframe.append(pipe.add_scan(r.stamp, pts, r.odom).keyframe is not None)
-            scans.append(pts)
+    for _, pts, out in feed(pipe, intel_head.records, until=intel_head.records[0].stamp + 200.0):
+        keyframe.append(out.keyframe is not None)
+        scans.append(pts)
     _, truth = pipe.trajectory()
     reloc = Relocalizer(pipe.graph.poses(), [k.scan for k in pipe.keyframes])
     rng = np.random.default_rng(0)
