@@ -79,7 +79,7 @@ def localize_passes(map_path: Path, log, passes: int, seed: int, config: Localiz
         shift = p * span
         first = True
         written, ms, covs, fixed = [], [], [], []
-        t_pass = time.perf_counter()
+        t_pass, c_pass = time.perf_counter(), time.process_time()
         for r in log.records:
             if isinstance(r, OdomRecord):
                 pipe.add_odometry(r.stamp + shift, compose(T, np.array([r.x, r.y, r.theta])))
@@ -93,11 +93,12 @@ def localize_passes(map_path: Path, log, passes: int, seed: int, config: Localiz
             ms.append(o.processing_ms)
             covs.append(o.covariance)
             fixed.append(pipe.localized)
-        wall = time.perf_counter() - t_pass
+        wall, cpu = time.perf_counter() - t_pass, time.process_time() - c_pass
         stamps, poses = pipe.trajectory()
         n = len(written)
         out.append({"pass": p + 1, "perturbation": T.tolist(), "written": np.asarray(written),
                     "poses": poses[-n:], "covs": np.asarray(covs), "ms": np.asarray(ms), "wall_s": wall,
+                    "cpu_ms_per_scan": 1e3 * cpu / max(n, 1),
                     "fixed": float(np.mean(fixed)), "relocalizations": pipe.relocalizations,
                     "window": len(pipe.window), "map_matches": pipe.map_matches})
     return pipe, out, load_s
@@ -168,14 +169,15 @@ def main(argv=None) -> dict:
                "rot_deg": float(e.rot_deg.mean()), "rot_std": float(e.rot_deg.std()),
                "ratio_to_mapping": float(e.trans.mean() / e_map.trans.mean()),
                "ms_mean": float(r["ms"].mean()), "ms_p99": float(np.percentile(r["ms"], 99)),
-               "wall_s": r["wall_s"], "scans_fixed": r["fixed"], "relocalizations": r["relocalizations"],
+               "cpu_ms_per_scan": r["cpu_ms_per_scan"], "wall_s": r["wall_s"], "scans_fixed": r["fixed"], "relocalizations": r["relocalizations"],
                "window": r["window"], "perturbation": r["perturbation"], **cc}
         rows.append(row)
         print(json.dumps(row))
     flat = rows[-1]["ms_mean"] / rows[0]["ms_mean"]
-    print(f"time per update, last pass / first: {flat:.2f}")
+    flat_cpu = rows[-1]["cpu_ms_per_scan"] / rows[0]["cpu_ms_per_scan"]
+    print(f"time per update, last pass / first: {flat:.2f} (wall), {flat_cpu:.2f} (CPU, whole process)")
     res = {"mapping": {"trans_m": float(e_map.trans.mean()), "rot_deg": float(e_map.rot_deg.mean())},
-           "passes": rows, "time_ratio": flat, "map_load_s": load_s}
+           "passes": rows, "time_ratio": flat, "cpu_time_ratio": flat_cpu, "map_load_s": load_s}
     if a.json:
         a.json.write_text(json.dumps(res, indent=2))
     return res

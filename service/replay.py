@@ -311,6 +311,20 @@ def _resume_point(session: zenoh.Session, robot: str, timeout: float) -> Optiona
         time.sleep(0.1)
 
 
+def _in_log_order(scans: list, stamps) -> Optional[list]:
+    """The log's scan records the trajectory rows stand for: walked in order, so scans that
+    share a stamp (the Intel log has some) map to successive records. None if one is missing."""
+    out, i = [], 0
+    for t in np.round(np.asarray(stamps, float), 6):
+        while i < len(scans) and round(scans[i].stamp, 6) != t:
+            i += 1
+        if i == len(scans):
+            return None
+        out.append(scans[i])
+        i += 1
+    return out
+
+
 def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, realtime: bool = False,
                   window: int = 8, timeout: float = 30.0, connect_timeout: float = 10.0,
                   sensor: str = "laser", progress: Optional[Callable[[int, int], None]] = None,
@@ -390,10 +404,10 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
 
     accepted = [a for a in tracker.acks if a.accepted]
     if resume:  # the trajectory also holds scans stored before: take them all, by stamp
-        by_stamp = {round(r.stamp, 6): r for r in scans}
-        held = [by_stamp.get(round(float(t), 6)) for t in traj.stamps]
-        if any(r is None for r in held):
-            raise DataError(f"service trajectory of robot {robot!r} has stamps that are not in this log")
+        held = _in_log_order(scans, traj.stamps)
+        if held is None:
+            raise DataError(f"service trajectory of robot {robot!r} has stamps that are not in this log "
+                            "(in its order)")
         ms = {a.seq: a.processing_ms for a in accepted}
         accepted = [ScanAck(seq=r.seq, stamp=r.stamp, accepted=True, processing_ms=ms.get(r.seq, 0.0))
                     for r in held]
