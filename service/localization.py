@@ -27,7 +27,7 @@ from frontends.laser2d import Laser2DConfig, Laser2DFrontend
 from frontends.map_reference import MapMatchConfig, MapReference
 from frontends.relocalize import RelocalizeResult, Relocalizer, RelocalizerConfig
 from frontends.scan2d import make_scan_points
-from frontends.se2 import adjoint, compose, inverse, tangent_error, tangent_to_world
+from frontends.se2 import compose, inverse, tangent_error
 from graph.fuser import FuserConfig, PoseFuser
 from graph.window import SlidingWindow2D, WindowConfig
 
@@ -117,17 +117,9 @@ class LocalizationPipeline(OdometryFusion):
         self._stamps.append(stamp)
         self._rows.append(key)
         self._relative.append(np.asarray(rel, float))
-        pose = compose(self._node_pose[key], rel)
-        Ainv = np.linalg.inv(adjoint(rel))
-        B = tangent_to_world(pose[2])
         anchor_cov = self.window.latest_covariance() if self.localized else np.diag([1e2, 1e2, 10.0])
-        world_cov = B @ (Ainv @ anchor_cov @ Ainv.T + result.covariance) @ B.T
-        self._global_cov = B @ (Ainv @ anchor_cov @ Ainv.T) @ B.T
-        if self.localized:
-            local_cov = B @ (result.covariance + np.diag(np.square(self.config.anchor_sigma))) @ B.T
-            self.fuser.correct(pose, local_cov, odom_pose)
-            if self.fuser.stamp is None:
-                self.fuser.stamp = stamp
+        pose, world_cov = self._place(self._node_pose[key], anchor_cov, result, odom_pose, stamp,
+                                      correct=self.localized)
         self.scans_processed += 1
         ms = (time.perf_counter() - t0) * 1e3
         self.update_ms.append(ms)

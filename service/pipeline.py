@@ -103,6 +103,24 @@ class OdometryFusion:
         found = self.odometry.at(stamp)
         return None if found is None else found[0]
 
+    def _place(self, anchor_pose, anchor_cov, result, odom_pose, stamp: float, correct: bool = True):
+        """The scan's map pose from its anchor keyframe's, and its covariance (map frame): the
+        anchor's marginal carried to the scan plus the scan's own match uncertainty. The
+        fuser is corrected with the local part only: successive scans share the anchor's
+        (global) error, so feeding the marginal each scan would count it many times over;
+        the published covariance adds it back (``_global_cov``)."""
+        pose = compose(anchor_pose, result.relative)
+        Ainv = np.linalg.inv(adjoint(result.relative))
+        B = tangent_to_world(pose[2])
+        self._global_cov = B @ Ainv @ anchor_cov @ Ainv.T @ B.T
+        world_cov = self._global_cov + B @ result.covariance @ B.T
+        if correct:
+            local_cov = B @ (result.covariance + np.diag(np.square(self.config.anchor_sigma))) @ B.T
+            self.fuser.correct(pose, local_cov, odom_pose)
+            if self.fuser.initialized and self.fuser.stamp is None:
+                self.fuser.stamp = stamp
+        return pose, world_cov
+
     def _scan_odometry(self, stamp: float, odom_pose) -> np.ndarray:
         """A scan's odometry pose (its own, or the stream's at its stamp); refuses time going back."""
         if stamp < self._last_scan_stamp:
@@ -152,21 +170,7 @@ class RobotPipeline(OdometryFusion):
         if result.new_keyframe is not None:
             accepted, rejected = self._insert_keyframe(result, odom_pose, stamp)
         self.graph.add_scan(stamp, result.anchor, result.relative)
-        anchor_pose = self.graph.pose(result.anchor)
-        pose = compose(anchor_pose, result.relative)
-        # The graph pose's uncertainty in the map frame: the anchor's marginal carried
-        # to the scan, plus the scan's own match uncertainty.
-        Ainv = np.linalg.inv(adjoint(result.relative))
-        B = tangent_to_world(pose[2])
-        world_cov = B @ (Ainv @ self._anchor_cov @ Ainv.T + result.covariance) @ B.T
-        self._global_cov = B @ (Ainv @ self._anchor_cov @ Ainv.T) @ B.T
-        # The fuser gets only the local part: successive graph poses share the anchor's
-        # (global) error, so feeding the marginal each scan would count it many times
-        # over; with the local part the published pose follows the graph closely.
-        local_cov = B @ (result.covariance + np.diag(np.square(self.config.anchor_sigma))) @ B.T
-        self.fuser.correct(pose, local_cov, odom_pose)
-        if self.fuser.initialized and self.fuser.stamp is None:
-            self.fuser.stamp = stamp
+        pose, world_cov = self._place(self.graph.pose(result.anchor), self._anchor_cov, result, odom_pose, stamp)
         self.scans_processed += 1
         if self.journal is not None:
             self.journal(self)
