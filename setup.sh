@@ -4,6 +4,11 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
+# open3d loads libusb-1.0 at import time
+if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+fi
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
