@@ -27,7 +27,6 @@ from pydantic import (
     ValidationError,
     ValidationInfo,
     WithJsonSchema,
-    field_validator,
     model_validator,
 )
 
@@ -38,8 +37,13 @@ __all__ = [
     "MAX_BEAMS",
     "MAX_TRAJECTORY",
     "KNOWN_ERROR_CODES",
+    "MAX_SWEEP_LINES",
+    "MAX_SWEEP_POINTS",
+    "MAX_SWEEP_SECONDS",
     "Pose2D",
+    "Pose3D",
     "LaserScan2D",
+    "SpinningSweep",
     "Odometry2D",
     "PoseEstimate2D",
     "Trajectory2D",
@@ -56,6 +60,9 @@ __all__ = [
 
 MAX_BEAMS = 8192
 MAX_TRAJECTORY = 2_000_000
+MAX_SWEEP_LINES = 4096
+MAX_SWEEP_POINTS = 2_000_000  # beams of one sweep (L * B); 8 MB of float32
+MAX_SWEEP_SECONDS = 10.0  # first to last scanline; a real half revolution takes ~1.4 s
 TWO_PI = 2.0 * math.pi
 FOV_SLACK = 1e-6  # drivers often report n = 2pi/inc + 1 beams; allow the rounding
 MAX_ANGLE_INCREMENT = 0.2
@@ -189,6 +196,44 @@ def _poses(v: Any, info: ValidationInfo) -> np.ndarray:
     return a
 
 
+def _line_vector(v: Any, info: ValidationInfo, what: str) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), what, info)
+    if a.ndim != 1:
+        raise ValueError(f"{what} must be 1-D, got shape {a.shape}")
+    if not 1 <= a.size <= MAX_SWEEP_LINES:
+        raise ValueError(f"{what} must have 1..{MAX_SWEEP_LINES} scanlines, got {a.size}")
+    _require_finite(a, what)
+    return a
+
+
+def _line_angles(v: Any, info: ValidationInfo) -> np.ndarray:
+    return _line_vector(v, info, "line_angles")
+
+
+def _line_stamps(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _line_vector(v, info, "line_stamps")
+    if a.size > 1 and (np.diff(a) < 0).any():
+        raise ValueError("line_stamps must be non-decreasing")
+    return a
+
+
+def _sweep_ranges(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float32), "ranges", info)
+    if a.ndim != 2:
+        raise ValueError(f"ranges must be 2-D (scanlines, beams), got shape {a.shape}")
+    lines, beams = a.shape
+    if not 1 <= lines <= MAX_SWEEP_LINES:
+        raise ValueError(f"ranges must have 1..{MAX_SWEEP_LINES} scanlines, got {lines}")
+    if not 1 <= beams <= MAX_BEAMS:
+        raise ValueError(f"ranges must have 1..{MAX_BEAMS} beams, got {beams}")
+    if a.size > MAX_SWEEP_POINTS:
+        raise ValueError(f"ranges has {a.size} beams in all, more than MAX_SWEEP_POINTS ({MAX_SWEEP_POINTS})")
+    _require_finite(a, "ranges")
+    if (a < 0).any():
+        raise ValueError("ranges must be >= 0")
+    return a
+
+
 def _array_type(fn, schema: dict):
     # model_dump(mode="json") / model_json_schema() need a list view; the binary
     # wire format (proto.wire) never uses it.
@@ -205,6 +250,9 @@ Ranges = _array_type(_ranges, _NUMS)
 Covariance = _array_type(_covariance, {"type": "array", "items": _NUMS})
 Stamps = _array_type(_stamps, _NUMS)
 Poses = _array_type(_poses, {"type": "array", "items": _NUMS})
+LineAngles = _array_type(_line_angles, _NUMS)
+LineStamps = _array_type(_line_stamps, _NUMS)
+SweepRanges = _array_type(_sweep_ranges, {"type": "array", "items": _NUMS})
 
 # --------------------------------------------------------------------------- base
 
@@ -267,17 +315,104 @@ class Pose2D(_PoseLike, _Model):
     theta: Finite = Field(0.0, description="heading in radians; not normalised")
 
 
-class LaserScan2D(_Model):
+def _rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Rz(yaw) @ Ry(pitch) @ Rx(roll) (ROS fixed-axis roll, pitch, yaw)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+class Pose3D(_Model):
+    """A rigid transform: position in metres, orientation as ROS roll, pitch, yaw (radians)."""
+
+    x: Finite = Field(0.0, description="metres")
+    y: Finite = Field(0.0, description="metres")
+    z: Finite = Field(0.0, description="metres")
+    roll: Finite = Field(0.0, description="radians, about x (applied first)")
+    pitch: Finite = Field(0.0, description="radians, about y")
+    yaw: Finite = Field(0.0, description="radians, about z (applied last): R = Rz(yaw) Ry(pitch) Rx(roll)")
+
+    def rotation(self) -> np.ndarray:
+        """3x3 float64 rotation R = Rz(yaw) @ Ry(pitch) @ Rx(roll)."""
+        return _rotation(self.roll, self.pitch, self.yaw)
+
+    def matrix(self) -> np.ndarray:
+        """4x4 float64 homogeneous transform (child frame -> parent frame)."""
+        m = np.eye(4)
+        m[:3, :3] = self.rotation()
+        m[:3, 3] = (self.x, self.y, self.z)
+        return m
+
+
+class _Beams:
+    """Beam rules shared by every fan of a 2D laser (LaserScan2D, SpinningSweep).
+
+    The beams are the last axis of ``ranges``. No annotations here: pydantic
+    would turn them into fields; each model declares the fields and calls
+    ``_check_beams`` from its own model validator.
+    """
+
+    def _check_beams(self) -> None:
+        if self.range_max <= self.range_min:
+            raise ValueError("range_max must be > range_min")
+        sweep = (self.ranges.shape[-1] - 1) * self.angle_increment
+        if abs(sweep) > TWO_PI + FOV_SLACK:
+            raise ValueError(f"field of view {abs(sweep):.6f} rad exceeds 2*pi")
+        if abs(self.angle_min + sweep) > TWO_PI + FOV_SLACK:
+            raise ValueError("last beam angle is outside [-2*pi, 2*pi]")
+
+    def beam_angles(self) -> np.ndarray:
+        """Beam angles in the sensor frame, radians (float64)."""
+        n = self.ranges.shape[-1]
+        return self.angle_min + np.arange(n, dtype=np.float64) * self.angle_increment
+
+    def valid_mask(self) -> np.ndarray:
+        """Beams with a real return: range_min <= r <= range_max and r > 0.
+
+        r == 0 is excluded even when range_min == 0: many drivers use 0 for
+        "no echo", and a zero-length beam carries no geometry anyway.
+        """
+        r = self.ranges
+        return (r >= self.range_min) & (r <= self.range_max) & (r > 0)
+
+
+def _angle_increment(v: float) -> float:
+    if not 0.0 < abs(v) <= MAX_ANGLE_INCREMENT:
+        raise ValueError(f"angle_increment must satisfy 0 < |inc| <= {MAX_ANGLE_INCREMENT}")
+    return v
+
+
+# Field declarations of a beam fan, shared so both models keep the same rules.
+AngleIncrement = Annotated[float, Field(allow_inf_nan=False), AfterValidator(_angle_increment)]
+_INCREMENT_DOC = f"radians between beams; 0 < |inc| <= {MAX_ANGLE_INCREMENT}, sign = sweep direction"
+
+
+def _angle_min_field():
+    return Field(ge=-TWO_PI, le=TWO_PI, description="angle of beam 0, radians")
+
+
+def _range_min_field():
+    return Field(ge=0, description="metres")
+
+
+def _range_max_field():
+    return Field(gt=0, le=MAX_RANGE, description="metres; > range_min")
+
+
+class LaserScan2D(_Beams, _Model):
     stamp: Finite = Field(gt=0, description=_STAMP)
     seq: Count = Field(description="sender's scan counter, echoed in ScanAck.seq")
     frame_id: FrameName = Field("laser", description="sensor frame name")
     mount: Pose2D = Field(default_factory=Pose2D, description="sensor pose in base_link (m, rad)")
-    angle_min: Finite = Field(ge=-TWO_PI, le=TWO_PI, description="angle of beam 0, radians")
-    angle_increment: Finite = Field(
-        description=f"radians between beams; 0 < |inc| <= {MAX_ANGLE_INCREMENT}, sign = sweep direction"
-    )
-    range_min: Finite = Field(ge=0, description="metres")
-    range_max: Finite = Field(gt=0, le=MAX_RANGE, description="metres; > range_min")
+    angle_min: Finite = _angle_min_field()
+    angle_increment: AngleIncrement = Field(description=_INCREMENT_DOC)
+    range_min: Finite = _range_min_field()
+    range_max: Finite = _range_max_field()
     ranges: Ranges = Field(
         description="metres, float32, 1..MAX_BEAMS beams, finite and >= 0; values "
         "outside [range_min, range_max] mean 'no return'"
@@ -289,36 +424,73 @@ class LaserScan2D(_Model):
         "the odometry stream",
     )
 
-    @field_validator("angle_increment")
-    @classmethod
-    def _check_increment(cls, v: float) -> float:
-        if not 0.0 < abs(v) <= MAX_ANGLE_INCREMENT:
-            raise ValueError(f"angle_increment must satisfy 0 < |inc| <= {MAX_ANGLE_INCREMENT}")
-        return v
-
     @model_validator(mode="after")
     def _check_geometry(self) -> "LaserScan2D":
-        if self.range_max <= self.range_min:
-            raise ValueError("range_max must be > range_min")
-        sweep = (self.ranges.size - 1) * self.angle_increment
-        if abs(sweep) > TWO_PI + FOV_SLACK:
-            raise ValueError(f"field of view {abs(sweep):.6f} rad exceeds 2*pi")
-        if abs(self.angle_min + sweep) > TWO_PI + FOV_SLACK:
-            raise ValueError("last beam angle is outside [-2*pi, 2*pi]")
+        self._check_beams()
         return self
 
     def angles(self) -> np.ndarray:
         """Beam angles in the sensor frame, radians (float64)."""
-        return self.angle_min + np.arange(self.ranges.size, dtype=np.float64) * self.angle_increment
+        return self.beam_angles()
 
-    def valid_mask(self) -> np.ndarray:
-        """Beams with a real return: range_min <= r <= range_max and r > 0.
 
-        r == 0 is excluded even when range_min == 0: many drivers use 0 for
-        "no echo", and a zero-length beam carries no geometry anyway.
-        """
-        r = self.ranges
-        return (r >= self.range_min) & (r <= self.range_max) & (r > 0)
+class SpinningSweep(_Beams, _Model):
+    """One half revolution of a 2D laser spinning about its mount's x axis: a full 3D sweep.
+
+    Point of scanline i, beam j, in base_link at the scanline's time::
+
+        mount.matrix() @ Rx(line_angles[i]) @ laser.matrix() @ [r cos a_j, r sin a_j, 0, 1]
+
+    with r = ranges[i, j] and a_j = angle_min + j * angle_increment. The robot
+    moves during a sweep: undoing that motion (with line_stamps) is the receiver's job.
+    """
+
+    stamp: Finite = Field(gt=0, description=_STAMP + "; of the last scanline")
+    seq: Count = Field(description="sender's sweep counter")
+    frame_id: FrameName = Field("spin_laser", description="sensor frame name")
+    mount: Pose3D = Field(description="spin frame in base_link; the spin axis is its x axis")
+    laser: Pose3D = Field(
+        default_factory=Pose3D, description="laser frame in the rotating frame at encoder angle 0"
+    )
+    angle_min: Finite = _angle_min_field()
+    angle_increment: AngleIncrement = Field(description=_INCREMENT_DOC)
+    range_min: Finite = _range_min_field()
+    range_max: Finite = _range_max_field()
+    line_angles: LineAngles = Field(
+        description="(L,) float64 encoder angle of each scanline, radians (may wrap)"
+    )
+    line_stamps: LineStamps = Field(
+        description=f"(L,) float64 time of each scanline, seconds; non-decreasing, <= stamp, "
+        f"within {MAX_SWEEP_SECONDS:g} s of stamp"
+    )
+    ranges: SweepRanges = Field(
+        description=f"(L, B) float32 metres, finite and >= 0; 1 <= L <= {MAX_SWEEP_LINES}, "
+        f"1 <= B <= MAX_BEAMS, L*B <= {MAX_SWEEP_POINTS}; values outside [range_min, range_max] "
+        "mean 'no return'"
+    )
+
+    @model_validator(mode="after")
+    def _check_sweep(self) -> "SpinningSweep":
+        lines = self.ranges.shape[0]
+        if self.line_angles.size != lines or self.line_stamps.size != lines:
+            raise ValueError(
+                f"{lines} scanlines of ranges but {self.line_angles.size} line_angles "
+                f"and {self.line_stamps.size} line_stamps"
+            )
+        if self.line_stamps[-1] > self.stamp:
+            raise ValueError("line_stamps must be <= stamp (the time of the last scanline)")
+        if self.stamp - self.line_stamps[0] > MAX_SWEEP_SECONDS:
+            raise ValueError(f"sweep spans more than {MAX_SWEEP_SECONDS:g} s (stamp - line_stamps[0])")
+        self._check_beams()
+        return self
+
+    @property
+    def lines(self) -> int:
+        return int(self.ranges.shape[0])
+
+    @property
+    def beams(self) -> int:
+        return int(self.ranges.shape[1])
 
 
 class Odometry2D(_PoseLike, _Model):

@@ -45,6 +45,7 @@ from .models import (
     LaserScan2D,
     Odometry2D,
     Pose2D,
+    Pose3D,
     PoseEstimate2D,
     PoseQuery,
     RelocalizeQuery,
@@ -52,6 +53,7 @@ from .models import (
     RobotStatus,
     ScanAck,
     ServiceStatus,
+    SpinningSweep,
     Trajectory2D,
 )
 
@@ -74,6 +76,8 @@ TYPE_IDS: dict[type, int] = {
     PoseQuery: 10,
     RelocalizeQuery: 11,
     RelocalizeResult2D: 12,
+    Pose3D: 13,
+    SpinningSweep: 14,
 }
 _BY_ID: dict[int, type] = {v: k for k, v in TYPE_IDS.items()}
 

@@ -9,6 +9,7 @@ from proto import (
     LaserScan2D,
     Odometry2D,
     Pose2D,
+    Pose3D,
     PoseEstimate2D,
     PoseQuery,
     RelocalizeQuery,
@@ -16,6 +17,7 @@ from proto import (
     RobotStatus,
     ScanAck,
     ServiceStatus,
+    SpinningSweep,
     Trajectory2D,
 )
 
@@ -38,6 +40,25 @@ def scan_kwargs(n: int = 1081, **over):
     return kw
 
 
+def sweep_kwargs(lines: int = 6, beams: int = 32, **over):
+    """A small valid SpinningSweep (the real sensor: 60 x 1081), tilted 20 deg like the seed's robot."""
+    t = 976052883.0 + np.arange(1, lines + 1) * (1.4 / 60)
+    kw = dict(
+        stamp=float(t[-1]),
+        seq=3,
+        mount=Pose3D(x=0.1, z=1.0, pitch=np.radians(20.0)),
+        angle_min=-3 * np.pi / 4,
+        angle_increment=min(1.5 * np.pi / max(beams - 1, 1), 0.2),
+        range_min=0.1,
+        range_max=30.0,
+        line_angles=np.arange(lines) * (np.pi / 60),
+        line_stamps=t,
+        ranges=np.linspace(0.0, 35.0, lines * beams, dtype=np.float32).reshape(lines, beams),
+    )
+    kw.update(over)
+    return kw
+
+
 def pose_estimate(**over):
     kw = dict(stamp=976052883.1, x=1.5, y=-2.0, theta=0.3, covariance=COV, source="fused")
     kw.update(over)
@@ -51,6 +72,10 @@ def samples() -> dict[str, object]:
     return {
         "pose2d": Pose2D(x=1.0, y=-2.5, theta=3.5),
         "pose2d_default": Pose2D(),
+        "pose3d": Pose3D(x=0.1, y=-0.2, z=1.0, roll=0.01, pitch=0.35, yaw=-2.0),
+        "pose3d_default": Pose3D(),
+        "sweep": SpinningSweep(**sweep_kwargs()),
+        "sweep_1x1": SpinningSweep(**sweep_kwargs(lines=1, beams=1, laser=Pose3D(y=0.02, yaw=0.1))),
         "scan": LaserScan2D(**scan_kwargs()),
         "scan_1beam": LaserScan2D(**scan_kwargs(n=1)),
         "scan_reversed": LaserScan2D(**scan_kwargs(angle_min=2.3, angle_increment=-0.004)),
