@@ -46,6 +46,7 @@ from proto.models import (
     RobotStatus,
     ScanAck,
     ServiceStatus,
+    SpinningSweep,
     Trajectory2D,
     parse_pose_query,
     parse_relocalize_query,
@@ -74,7 +75,10 @@ except Exception:  # not installed (running from a checkout)
 
 DEFAULT_MAX_QUEUE = 256
 DEFAULT_MAX_ROBOTS = 64
-DEFAULT_MAX_INPUT_BYTES = 1 << 20  # a MAX_BEAMS scan is ~33 KiB; nothing legitimate comes close
+# A MAX_BEAMS scan is ~33 KiB, a 60 x 1,081 spinning-laser sweep ~260 KiB; 4 MiB leaves a
+# denser 3D sensor room and still bounds what one message can cost.
+DEFAULT_MAX_INPUT_BYTES = 4 << 20
+_SCAN_TYPES = (LaserScan2D, SpinningSweep)
 
 
 class ServiceConfig(BaseModel):
@@ -239,7 +243,7 @@ class _Robot:
                 raise ServiceUnavailable("the service is shutting down")
             if kind == "scan" and self.sensor is not None and sensor != self.sensor:
                 raise BadInput(
-                    f"only one 2D laser per robot is supported for now: robot {self.name!r} already "
+                    f"only one laser per robot is supported for now: robot {self.name!r} already "
                     f"uses sensor {self.sensor!r}, so scans from sensor {sensor!r} are refused")
             last = self.last_in[kind]
             if msg.stamp < last:
@@ -376,14 +380,17 @@ class _Robot:
             self.latest = data
         self.pose_pub.put(data)
 
-    def _scan(self, msg: LaserScan2D, key: str) -> None:
+    def _scan(self, msg: LaserScan2D | SpinningSweep, key: str) -> None:
         t0 = time.perf_counter()
         try:
-            m = msg.mount
-            odom = getattr(msg, "odom", None)
-            out = self.backend.scan(msg.stamp, msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min,
-                                    msg.range_max, (m.x, m.y, m.theta),
-                                    None if odom is None else (odom.x, odom.y, odom.theta))
+            if isinstance(msg, SpinningSweep):
+                out = self.backend.sweep(msg)
+            else:
+                m = msg.mount
+                odom = getattr(msg, "odom", None)
+                out = self.backend.scan(msg.stamp, msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min,
+                                        msg.range_max, (m.x, m.y, m.theta),
+                                        None if odom is None else (odom.x, odom.y, odom.theta))
             pose = _estimate(msg.stamp, out["pose"], out["covariance"], "graph")
         except Exception as exc:
             self._failed("scan", key, exc, seq=msg.seq)
@@ -725,14 +732,14 @@ class ZenlocService:
             if size > self.max_input_bytes:
                 raise MessageTooLarge(f"{size}-byte {kind} message exceeds this service's input limit "
                                       f"of {self.max_input_bytes} bytes")
-            msg = wire.decode(payload.to_bytes(), expected=Odometry2D if kind == "odom" else LaserScan2D)
+            msg = wire.decode(payload.to_bytes(), expected=Odometry2D if kind == "odom" else _SCAN_TYPES)
             if robot is None:
                 robot = self._get_or_create(parsed.robot)
                 robot.note_received(kind)
             robot.submit(kind, msg, key, parsed.sensor)
         except (ProtoError, ZenlocError) as exc:
             self._refuse(robot, name, kind, key, exc, seq=getattr(msg, "seq", None))
-            if kind == "scan" and isinstance(msg, LaserScan2D) and name is not None:
+            if kind == "scan" and isinstance(msg, _SCAN_TYPES) and name is not None:
                 self._ack(name, msg, accepted=False, processing_ms=0.0)
 
     def _refuse(self, robot: Optional[_Robot], name: Optional[str], kind: Optional[str], key: str,

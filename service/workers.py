@@ -56,6 +56,33 @@ class LocalBackend:
                 "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
                 **self._report()}
 
+    def sweep(self, msg):
+        """One spinning-laser sweep (proto.SpinningSweep). A robot's first sweep makes its
+        pipeline a SweepPipeline (a robot has one sensor: the server refuses a second)."""
+        from frontends.spin_geometry import from_message
+
+        from .sweep_pipeline import SweepPipeline
+
+        pipe = self.pipeline
+        if not isinstance(pipe, SweepPipeline):
+            if not isinstance(pipe, RobotPipeline) or pipe.scans_processed or len(pipe.graph):
+                raise BadInput(f"robot {pipe.name!r} already maps with 2D scans (or localizes on a 2D map); "
+                               "sweeps are refused")
+            if pipe.journal is not None:
+                raise BadInput("the durable store (--data-dir) does not keep spinning-laser robots yet; "
+                               "serve without --data-dir for them")
+            sweep_pipe = SweepPipeline(pipe.name)
+            sweep_pipe.odometry, sweep_pipe.fuser = pipe.odometry, pipe.fuser   # odometry so far carries over
+            sweep_pipe.fused, sweep_pipe._last_odom_stamp = pipe.fused, pipe._last_odom_stamp
+            sweep_pipe.odom_processed = pipe.odom_processed
+            self.pipeline = pipe = sweep_pipe
+        out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range))
+        flags = pipe.last_result.flags
+        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
+                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
+                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
+                "sweep_flags": list(flags)}
+
     def _report(self) -> dict:
         """Status extras: loop precision (refreshed when the loops change, or every 200 scans:
         it re-reads the whole estimate) or, when localizing, the fix."""
@@ -291,6 +318,9 @@ class ProcessBackend:
 
     def scan(self, *args):
         return self._call("scan", *args)
+
+    def sweep(self, *args):
+        return self._call("sweep", *args)
 
     def trajectory(self):
         return self._call("trajectory")

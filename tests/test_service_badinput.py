@@ -58,7 +58,7 @@ def _bad_odometry() -> dict[str, tuple[bytes, str]]:
         "bool for a number": (reframe(good, _set("x", [True])), "validation"),
         "zero stamp": (reframe(good, _set("stamp", 0.0)), "validation"),
         "wrong message type": (wire.encode(scan(0)), "decode"),
-        "oversized payload": (os.urandom(2 << 20), "oversized"),
+        "oversized payload": (os.urandom(5 << 20), "oversized"),
     }
 
 
@@ -90,7 +90,7 @@ def _bad_scans() -> dict[str, tuple[bytes, str]]:
         "negative seq": (reframe(good, _set("seq", -1)), "validation"),
         "bad frame_id": (reframe(good, _set("frame_id", "a/b")), "validation"),
         "wrong message type": (wire.encode(odom(0)), "decode"),
-        "oversized payload": (os.urandom(2 << 20), "oversized"),
+        "oversized payload": (os.urandom(5 << 20), "oversized"),
     }
 
 

@@ -1,0 +1,159 @@
+"""A robot with a spinning 2D laser: the path of one sweep from frontend to graph to fuser.
+
+    odometry ─────────────────────────────────────────────► fuser.predict ─► published pose
+    sweep ─► SweepFrontend (continuous-time match to the previous sweep) ─► keyframe + factor
+          ─► graph (iSAM2; earlier overlapping sweeps matched too) ─► fuser.correct
+          ─► planes of the deskewed sweep: the robot's plane map (relocalization)
+
+Every sweep is a keyframe: one sweep is 1.4 s of motion, and its factor is the match.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from frontends.ct_match import CTMatchConfig, TimedCloud, match_sweeps, se2_to_matrix
+from frontends.factors import RelativePoseFactor
+from frontends.se2 import between, compose
+from frontends.sweep3d import Sweep3DConfig, SweepFrontend, SweepResult
+from graph.fuser import FuserConfig, PoseFuser
+from graph.pose_graph import GraphConfig, PoseGraph2D
+
+from .odom_buffer import PoseHistory
+from .pipeline import OdometryFusion, ScanOutcome
+
+
+class NeighbourSweepConfig(BaseModel):
+    """Lu-Milios for sweeps: each new sweep also matched against earlier ones it overlaps."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    enabled: bool = True
+    radius: float = Field(1.5, gt=0, description="m between the sweeps' poses")
+    min_separation: int = Field(3, ge=2, description="keyframes back (nearer ones are chained already)")
+    max_matches: int = Field(2, ge=0)
+    # the deskewed sweeps are rigid: one trajectory sample per sweep
+    match: CTMatchConfig = CTMatchConfig(samples_per_sweep=1, schedule=((0.6, 0.8), (0.3, 0.4), (0.3, 0.25)))
+    max_error: float = Field(0.05, gt=0, description="m RMS of the pairs above which a match is refused")
+    min_pairs: int = Field(80, ge=1)
+
+
+class SweepPipelineConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    sweep: Sweep3DConfig = Sweep3DConfig()
+    graph: GraphConfig = GraphConfig()
+    fuser: FuserConfig = FuserConfig()
+    neighbours: NeighbourSweepConfig = NeighbourSweepConfig()
+    anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
+    keep_points: int = Field(20000, ge=0, description="deskewed points kept per keyframe (map, neighbours)")
+
+
+@dataclass
+class SweepKeyframe:
+    key: int
+    stamp: float
+    cloud: TimedCloud          # deskewed, strided to keep_points: one rigid "line"
+    flags: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _Local:
+    relative: np.ndarray
+    covariance: np.ndarray
+
+
+class SweepPipeline(OdometryFusion):
+    """Same queries as service.pipeline.RobotPipeline (pose, trajectory); sweeps instead of scans."""
+
+    def __init__(self, name: str, config: SweepPipelineConfig | None = None):
+        self.name = name
+        self.config = config or SweepPipelineConfig()
+        self.frontend = SweepFrontend(self.config.sweep)
+        self.graph = PoseGraph2D(self.config.graph)
+        self.fuser = PoseFuser(self.config.fuser)
+        self.odometry = PoseHistory()
+        self.fused = PoseHistory()
+        self.keyframes: list[SweepKeyframe] = []
+        self._global_cov = np.zeros((3, 3))
+        self._last_scan_stamp = -np.inf
+        self._last_odom_stamp = -np.inf
+        self.scans_processed = 0
+        self.odom_processed = 0
+        self.loops_accepted = 0
+        self.loops_rejected = 0
+        self.flag_counts: dict[str, int] = {}
+        self.last_result: SweepResult | None = None
+        self.journal = None
+
+    def _odom_at(self, t: float) -> np.ndarray:
+        found = self.odometry.at(t)
+        if found is not None:
+            return found[0]
+        # outside the buffered span: hold the nearest end (a sweep may start before odometry)
+        return self.odometry.poses[0] if t < self.odometry.stamps[0] else self.odometry.latest[1]
+
+    def add_sweep(self, stamp: float, sweep, odom_pose=None) -> ScanOutcome:
+        """sweep: frontends.spin_geometry.SweepPoints (points at their own times, per-line stamps)."""
+        t0 = time.perf_counter()
+        odom_pose = self._scan_odometry(stamp, odom_pose)
+        result = self.frontend.process(sweep, self._odom_at)
+        self._last_scan_stamp = stamp
+        for f in result.flags:
+            self.flag_counts[f] = self.flag_counts.get(f, 0) + 1
+        factors: list[RelativePoseFactor] = []
+        if result.factor is None:
+            initial = odom_pose
+        else:
+            initial = compose(self.graph.pose(result.factor.from_key), result.factor.delta)
+            factors.append(result.factor)
+        cloud = self._keyframe_cloud(result)
+        if self.config.neighbours.enabled and self.keyframes:
+            factors.extend(self._neighbour_factors(result.key, cloud, initial))
+        self.graph.add_keyframe(result.key, stamp, initial, factors)
+        self.keyframes.append(SweepKeyframe(result.key, stamp, cloud, result.flags))
+        self.graph.add_scan(stamp, result.key, np.zeros(3))
+        pose, world_cov = self._place(self.graph.pose(result.key), self.graph.marginal_covariance(result.key),
+                                      _Local(np.zeros(3), np.zeros((3, 3))), odom_pose, stamp)
+        self.scans_processed += 1
+        self.last_result = result
+        return ScanOutcome(stamp, pose, world_cov, result.key, 0, 0, result.match is not None,
+                           (time.perf_counter() - t0) * 1e3)
+
+    def _keyframe_cloud(self, result: SweepResult) -> TimedCloud:
+        pts = result.deskewed
+        n = self.config.keep_points
+        if pts.shape[0] > n > 0:
+            pts = pts[:: int(np.ceil(pts.shape[0] / n))]
+        return TimedCloud(pts, np.zeros(pts.shape[0], np.int64), np.array([result.stamp]))
+
+    def _neighbour_factors(self, key: int, cloud: TimedCloud, pose: np.ndarray) -> list[RelativePoseFactor]:
+        cfg = self.config.neighbours
+        if len(self.keyframes) < cfg.min_separation:
+            return []
+        poses = self.graph.poses(fresh=False)
+        older = poses[: len(self.keyframes) - cfg.min_separation + 1]
+        d = np.hypot(*(older[:, :2] - pose[:2]).T)
+        out = []
+        for j in np.argsort(d)[: cfg.max_matches]:
+            if d[j] > cfg.radius:
+                break
+            kf = self.keyframes[j]
+            guess = between(poses[j], pose)
+            m = match_sweeps(kf.cloud, se2_to_matrix(np.zeros(3))[None], cloud, se2_to_matrix(guess)[None],
+                             cfg.match)
+            ok = m.pairs >= cfg.min_pairs and m.rms <= cfg.max_error and not m.degenerate
+            if not ok:
+                self.loops_rejected += 1
+                continue
+            self.loops_accepted += 1
+            out.append(RelativePoseFactor(kf.key, key, m.relative_se2,
+                                          m.covariance * self.config.sweep.covariance_scale, "loop",
+                                          robust=True, source="ct_match_rigid"))
+        return out
+
+    # -- queries --------------------------------------------------------------------------------
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.graph.trajectory()
