@@ -44,6 +44,7 @@ class CTMatchConfig(BaseModel):
     gn_steps: int = Field(2, ge=1, description="Gauss-Newton steps per correspondence set")
     samples_per_sweep: int = Field(4, ge=1, description="trajectory samples per sweep")
     min_points: int = Field(6, ge=4, description="points for a surfel")
+    min_pairs: int = Field(20, ge=1, description="fewer surfel pairs than this: no match")
     normal_agreement_deg: float = Field(20.0, gt=0, lt=90)
     residual_floor: float = Field(0.01, gt=0, description="m: surfel pair noise floor (voxel discretization)")
     cauchy: float = Field(2.0, gt=0, description="Cauchy kernel width in sigmas (moved objects, wrong pairs)")
@@ -212,6 +213,8 @@ class _Problem:
         ib = jj[ia, first[has]]
         lo, hi = np.minimum(ia, ib), np.maximum(ia, ib)
         key = np.unique(lo * len(f) + hi)
+        if key.size < self.cfg.min_pairs:
+            return None
         # each surfel moves rigidly with the correction at its mean time as the steps go on
         k, a = _interp(f.mean_time, self.knots)
         self._surfel_at = (k, a, np.linalg.inv(_corrections_at(self.w, self.u, k, a)))
