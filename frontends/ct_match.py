@@ -44,6 +44,8 @@ class CTMatchConfig(BaseModel):
     gn_steps: int = Field(2, ge=1, description="Gauss-Newton steps per correspondence set")
     samples_per_sweep: int = Field(4, ge=1, description="trajectory samples per sweep")
     min_points: int = Field(6, ge=4, description="points for a surfel")
+    horizontal_deg: float = Field(15.0, gt=0, lt=90, description="ground: pairs with normals this close to "
+                                  "vertical (floors, ceilings, table tops) are left out")
     min_pairs: int = Field(20, ge=1, description="fewer surfel pairs than this: no match")
     normal_agreement_deg: float = Field(20.0, gt=0, lt=90)
     residual_floor: float = Field(0.01, gt=0, description="m: surfel pair noise floor (voxel discretization)")
@@ -58,6 +60,11 @@ class CTMatchConfig(BaseModel):
     ground: bool = True
     # A direction is degenerate when the surfels shrink its variance by less than this factor
     degenerate_ratio: float = Field(0.3, gt=0, lt=1)
+    degenerate_sigma: float = Field(0.01, gt=0, description="m (or rad at 1 m) left along such a direction to flag it")
+    # The pairs' noise model ignores that neighbouring pairs share errors (voxel
+    # discretization, the interpolation model): this factor, measured on the simulator
+    # (benchmarks/bench_sweeps.py, NEES), makes the covariance match the spread of the errors.
+    covariance_scale: float = Field(4.0, gt=0)
 
 
 @dataclass(frozen=True)
@@ -242,6 +249,10 @@ class _Problem:
         sig = np.sqrt(var)
         z = r / sig
         wrob = 1.0 / (1.0 + (z / cfg.cauchy) ** 2)           # Cauchy IRLS weight
+        if cfg.ground:
+            # Floors and ceilings say nothing about (x, y, yaw); their normals' noise would
+            # still pose as information (a tilted normal's x part) and hide a degeneracy.
+            wrob = np.where(np.abs(n[:, 2]) > np.cos(np.radians(cfg.horizontal_deg)), 0.0, wrob)
         P = r.size
         J = np.zeros((P, self.K, 6))
         for mu, t, sign in ((mu_a, f.mean_time[ia], 1.0), (mu_b, f.mean_time[ib], -1.0)):
@@ -350,16 +361,21 @@ def match_sweeps(a: TimedCloud, a_lines: np.ndarray, b: TimedCloud, b_lines: np.
     H, Hd, r, sig, wrob, f, ia, ib = last
     G = prob.relative_jacobian(B)
     cov_full = np.linalg.inv(H)
-    cov = G @ cov_full @ G.T
+    cov = cfg.covariance_scale * (G @ cov_full @ G.T)
     # the same system without the surfels: what odometry alone would say
     Hp, _ = prob._priors(np.zeros_like(H), np.zeros(H.shape[0]))
-    cov_prior = G @ np.linalg.inv(Hp) @ G.T
+    cov_prior = cfg.covariance_scale * (G @ np.linalg.inv(Hp) @ G.T)
     # generalized eigen-directions: variance ratio data/prior near 1 = the surfels add nothing
     Lp = np.linalg.cholesky(cov_prior + 1e-15 * np.eye(dof))
     Li = np.linalg.inv(Lp)
     ratio, vec = np.linalg.eigh(Li @ cov @ Li.T)
-    bad = ratio > cfg.degenerate_ratio
-    dirs = (Lp @ vec[:, bad]).T
+    dirs = (Lp @ vec).T
+    # degenerate: the surfels barely shrink the variance there, and what is left is not small
+    # (turning in place, odometry's translation is already tight: not a degeneracy)
+    unit = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
+    left = np.sqrt(np.einsum("ki,ij,kj->k", unit, cov, unit))
+    bad = (ratio > cfg.degenerate_ratio) & (left > cfg.degenerate_sigma)
+    dirs = dirs[bad]
     dirs = dirs / np.maximum(np.linalg.norm(dirs, axis=1, keepdims=True), 1e-12)
     inl = wrob > 0.5
     rms = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")

@@ -29,10 +29,6 @@ __all__ = ["Sweep3DConfig", "SweepResult", "SweepFrontend", "deskew"]
 class Sweep3DConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     match: CTMatchConfig = CTMatchConfig()
-    # The surfel pairs' noise model ignores that neighbouring pairs share errors (voxel
-    # discretization, the interpolation model); this factor, measured on the simulator
-    # (benchmarks/bench_sweeps.py: NEES), makes the covariance match the spread of real errors.
-    covariance_scale: float = Field(4.0, gt=0)
     max_range: float = Field(30.0, gt=0, description="m: farther returns are dropped (the seed's Hokuyo reaches 30 m)")
     min_return_fraction: float = Field(0.25, gt=0, lt=1, description="fewer returns than this: 'sparse'")
     odometry_sigma: tuple[float, float] = Field((0.05, 0.1), description="fallback factor noise per m / per rad")
@@ -94,8 +90,8 @@ class SweepFrontend:
                 lines, matched = seed, False
                 flags.append("odometry")
             else:
-                cov = match.covariance * cfg.covariance_scale
-                factor = RelativePoseFactor(pkey, key, match.relative_se2, cov, "scan", source="ct_match")
+                factor = RelativePoseFactor(pkey, key, match.relative_se2, match.covariance, "scan",
+                                            source="ct_match")
                 lines, matched = match.b_lines, True
                 if match.degenerate:
                     flags.append("degenerate")

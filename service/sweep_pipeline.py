@@ -150,7 +150,7 @@ class SweepPipeline(OdometryFusion):
                 continue
             self.loops_accepted += 1
             out.append(RelativePoseFactor(kf.key, key, m.relative_se2,
-                                          m.covariance * self.config.sweep.covariance_scale, "loop",
+                                          m.covariance, "loop",
                                           robust=True, source="ct_match_rigid"))
         return out
 

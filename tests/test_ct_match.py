@@ -137,7 +137,8 @@ def test_a_floor_alone_fixes_nothing_of_the_ground_pose():
     rng = np.random.default_rng(6)
     floor = np.c_[rng.uniform(-5, 5, (40000, 2)), rng.normal(0, 0.01, 40000)]
     c = TimedCloud(floor, np.zeros(len(floor), np.int64), np.array([0.0]))
-    d = TimedCloud(floor[::-1] + [0.05, 0, 0], np.zeros(len(floor), np.int64), np.array([1.0]))
+    # ten seconds apart: odometry alone leaves centimetres and degrees open, and the floor closes none
+    d = TimedCloud(floor[::-1] + [0.05, 0, 0], np.zeros(len(floor), np.int64), np.array([10.0]))
     r = match_sweeps(c, np.eye(4)[None], d, np.eye(4)[None], CTMatchConfig(samples_per_sweep=1))
     assert r.degenerate and len(r.degenerate_directions) == 3
 
