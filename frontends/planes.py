@@ -22,7 +22,8 @@ Region growing (``segment_planes``) works on the voxels of ``voxel_features``:
 5. stop after ``max_failures`` consecutive failed seeds (endpoint test failed, or the
    region was too small), when no free planar voxel is left, or at ``max_planes``.
 
-Normals point towards the sensor origin (0, 0, 0) of the input frame.
+Normals point towards the sensor origin (0, 0, 0) of the input frame (``viewpoint``
+when the input frame's origin is elsewhere, e.g. base_link on the floor).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from .voxel_features import VoxelFeatures, pack_keys, voxel_keys
 
 __all__ = ["Plane", "PlaneSegmentation", "RegionGrowConfig", "segment_planes", "ransac_planes",
-           "plane_from_points", "PlaneQuality", "plane_quality", "neighbour_lookup"]
+           "plane_from_points", "PlaneQuality", "plane_quality", "coplanar_surfaces", "neighbour_lookup"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,7 @@ class Plane:
 
 @dataclass(frozen=True)
 class PlaneSegmentation:
-    planes: list[Plane]       # largest (most voxels / inlier voxels) first
+    planes: list[Plane]       # largest first (region growing: most voxels; RANSAC: most inliers)
     labels: np.ndarray        # region growing: (M,) plane per voxel; RANSAC: (N,) per point; -1 none
     seconds: float            # wall time of the segmentation (not of the voxel features)
     seeds_tried: int = 0      # region growing: candidate seeds tested (RANSAC: planes tried)
@@ -91,6 +92,9 @@ class RegionGrowConfig(BaseModel):
     max_planes: int = Field(256, ge=1, description="at most this many planes")
     seed_batch: int = Field(16, ge=1, description="candidate seeds tested together (numpy over the batch)")
     seed: int = Field(0, description="seed of the default random generator (when no rng is passed)")
+    viewpoint: tuple[float, float, float] = Field((0.0, 0.0, 0.0),
+                                                  description="normals point towards this point of the input "
+                                                  "frame: the sensor origin (m)")
 
 
 # 26-neighbourhood offsets and their packed-key differences: pack_keys is linear in the
@@ -132,13 +136,15 @@ def _least_eigvec(s: np.ndarray) -> tuple[np.ndarray, float]:
     return v[:, 0], max(float(w[0]), 0.0)
 
 
-def _oriented(normal: np.ndarray, centroid: np.ndarray) -> tuple[np.ndarray, float]:
-    """Unit normal pointing towards the origin (n . (0 - c) >= 0), and its offset d = -n . c."""
+def _oriented(normal: np.ndarray, centroid: np.ndarray, viewpoint: np.ndarray | None = None
+              ) -> tuple[np.ndarray, float]:
+    """Unit normal pointing towards the viewpoint (default the origin): n . (v - c) >= 0,
+    and its offset d = -n . c."""
     n = normal / np.linalg.norm(normal)
-    d = -float(n @ centroid)
-    if d < 0:
-        n, d = -n, -d
-    return n, d
+    v = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, float)
+    if n @ (v - centroid) < 0:
+        n = -n
+    return n, -float(n @ centroid)
 
 
 def _plane_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -216,7 +222,8 @@ def segment_planes(features: VoxelFeatures, config: RegionGrowConfig = RegionGro
             failures += 1
     if cfg.merge_gap > 0 and len(regions) > 1:
         regions = _merge(regions, labels, look, f, cos_grow, cfg.grow_distance, cfg.merge_gap)
-    planes = [_region_plane(r, f) for r in regions]
+    view = np.asarray(cfg.viewpoint, float)
+    planes = [_region_plane(r, f, view) for r in regions]
     order = sorted(range(len(planes)), key=lambda i: (-planes[i].voxels.size, -planes[i].n_points))
     remap = np.full(len(planes) + 1, -1, np.int64)
     remap[np.array(order, np.int64)] = np.arange(len(order))
@@ -311,7 +318,7 @@ def _merge(regions: list[np.ndarray], labels: np.ndarray, look: neighbour_lookup
     return merged
 
 
-def _region_plane(region: np.ndarray, f: VoxelFeatures) -> Plane:
+def _region_plane(region: np.ndarray, f: VoxelFeatures, viewpoint: np.ndarray | None = None) -> Plane:
     """Plane of a region from the members' pooled scatter (count-weighted second moments)."""
     cnt = f.count[region].astype(float)
     n = cnt.sum()
@@ -323,7 +330,7 @@ def _region_plane(region: np.ndarray, f: VoxelFeatures) -> Plane:
     s = 0.5 * (s + s.T)
     v, lam = _least_eigvec(s)
     centroid = ref + c
-    normal, offset = _oriented(v, centroid)
+    normal, offset = _oriented(v, centroid, viewpoint)
     # bounds of the points, from the voxel moments: a voxel's points span about
     # mean +- sqrt(3) sigma per axis (uniform spread), clipped to the voxel's cube
     vs = f.voxel_size
@@ -335,14 +342,15 @@ def _region_plane(region: np.ndarray, f: VoxelFeatures) -> Plane:
                  rms=float(np.sqrt(lam)), voxels=np.sort(region), scatter=s)
 
 
-def plane_from_points(points: np.ndarray, voxel_size: float = 0.3) -> Plane:
-    """Least-squares (PCA) plane of a set of points, area from their distinct voxels."""
+def plane_from_points(points: np.ndarray, voxel_size: float = 0.3, viewpoint: np.ndarray | None = None) -> Plane:
+    """Least-squares (PCA) plane of a set of points, area from their distinct voxels; the
+    normal points towards ``viewpoint`` (default the origin)."""
     pts = np.asarray(points, float)
     c = pts.mean(axis=0)
     d = pts - c
     s = d.T @ d / len(pts)
     v, lam = _least_eigvec(s)
-    normal, offset = _oriented(v, c)
+    normal, offset = _oriented(v, c, viewpoint)
     n_vox = np.unique(pack_keys(voxel_keys(pts, voxel_size))).size
     return Plane(normal=normal, offset=offset, centroid=c, n_points=len(pts), area=float(n_vox * voxel_size ** 2),
                  extent_min=pts.min(axis=0), extent_max=pts.max(axis=0), rms=float(np.sqrt(lam)),
@@ -350,11 +358,14 @@ def plane_from_points(points: np.ndarray, voxel_size: float = 0.3) -> Plane:
 
 
 def ransac_planes(points: np.ndarray, *, distance: float = 0.03, max_planes: int = 12, min_points: int = 500,
-                  iterations: int = 1000, voxel_size: float = 0.3, seed: int | None = 0) -> PlaneSegmentation:
+                  iterations: int = 1000, voxel_size: float = 0.3, seed: int | None = 0,
+                  viewpoint: Sequence[float] = (0.0, 0.0, 0.0)) -> PlaneSegmentation:
     """Baseline: open3d's RANSAC ``segment_plane`` repeatedly on the raw points, removing
     each plane's inliers, until ``max_planes`` planes or a plane of fewer than
     ``min_points`` inliers. Each plane is refitted (PCA) to its inliers; labels are per
-    point. ``seed`` seeds open3d's generator (None: leave it)."""
+    point, normals towards ``viewpoint`` (the sensor origin). ``seed`` seeds open3d's
+    generator (None: leave it); open3d 0.20 runs the RANSAC iterations on several threads,
+    so the inlier sets still vary slightly from run to run."""
     import open3d as o3d  # noqa: PLC0415  (heavy: only the baseline needs it)
 
     t0 = time.perf_counter()
@@ -373,11 +384,12 @@ def ransac_planes(points: np.ndarray, *, distance: float = 0.03, max_planes: int
         if inl.size < min_points:
             break
         idx = remaining[inl]
-        found.append((plane_from_points(pts[idx], voxel_size), idx))
+        found.append((plane_from_points(pts[idx], voxel_size, np.asarray(viewpoint, float)), idx))
         keep = np.ones(remaining.size, bool)
         keep[inl] = False
         remaining = remaining[keep]
-    found.sort(key=lambda pi: (-pi[0].area, -pi[0].n_points))
+    # most inliers first (the area of a thin slice of noise left over a big plane can be large)
+    found.sort(key=lambda pi: -pi[0].n_points)
     for i, (_, idx) in enumerate(found):
         labels[idx] = i
     return PlaneSegmentation([p for p, _ in found], labels, time.perf_counter() - t0, tried)
@@ -395,6 +407,7 @@ class PlaneQuality:
     fragments[g]: segmented planes matched to g. For segmented plane j: match[j] its true
     face (most of its points' face, -1 when most lie on none), purity[j] the share of its
     points on that face, angle_deg[j] / offset_err[j] its normal / offset error against it.
+    With join_coplanar the true "faces" are coplanar_surfaces (surface_of_face maps them).
     """
 
     truth_points: np.ndarray
@@ -404,6 +417,7 @@ class PlaneQuality:
     purity: np.ndarray
     angle_deg: np.ndarray
     offset_err: np.ndarray
+    surface_of_face: np.ndarray | None = None   # truth index (surface) of each given face
 
     @property
     def seen(self) -> np.ndarray:
@@ -423,16 +437,40 @@ def _face(t: Any) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
     return n / scale, float(d) / scale, np.asarray(lo, float), np.asarray(hi, float)
 
 
+def coplanar_surfaces(truth: Sequence[Any], gap: float = 0.05) -> np.ndarray:
+    """Surface id of every true face: coplanar faces (same normal and offset) whose boxes
+    touch (within ``gap``) are one surface, e.g. a wall on both sides of a door and the
+    lintel above it, which no segmentation could (or should) tell apart."""
+    faces = [_face(x) for x in truth]
+    parent = list(range(len(faces)))
+
+    def root(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for i, (ni, di, loi, hii) in enumerate(faces):
+        for j in range(i + 1, len(faces)):
+            nj, dj, loj, hij = faces[j]
+            if ni @ nj > 1 - 1e-9 and abs(di - dj) < 1e-6 and np.all(np.maximum(loj - hii, loi - hij) <= gap):
+                ri, rj = root(i), root(j)
+                parent[max(ri, rj)] = min(ri, rj)
+    return np.unique([root(k) for k in range(len(faces))], return_inverse=True)[1].reshape(-1)
+
+
 def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence[Plane], truth: Sequence[Any],
                   *, pose: np.ndarray | None = None, tolerance: float = 0.05, margin: float = 0.05,
-                  min_truth_points: int = 200) -> PlaneQuality:
+                  min_truth_points: int = 200, join_coplanar: float | None = 0.05) -> PlaneQuality:
     """Coverage of the true faces and purity / angle / offset error of the segmented planes.
 
     points (N, 3) and planes in the sensor frame, point_labels (N,) plane per point (-1 none);
     truth: faces with normal, offset (n . x + d = 0), bbox_min, bbox_max in the truth frame
     (objects, dicts or tuples); pose (4, 4) the sensor in the truth frame (None: identity).
     A point lies on a face when within ``tolerance`` of its plane and ``margin`` of its box
-    (the nearest such face when several qualify).
+    (the nearest such face when several qualify). With ``join_coplanar`` (a gap in metres)
+    touching coplanar faces count as one true plane (coplanar_surfaces); the per-truth
+    arrays are then per surface.
     """
     pts = np.asarray(points, float)
     lab = np.asarray(point_labels, np.int64)
@@ -448,6 +486,13 @@ def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence
         inside = (r <= tolerance) & np.all((world >= lo - margin) & (world <= hi + margin), axis=1) & (r < best)
         gt[inside] = k
         best[inside] = r[inside]
+    surf = np.arange(g)
+    if join_coplanar is not None and g:
+        surf = coplanar_surfaces(truth, join_coplanar)
+        first = np.unique(surf, return_index=True)[1]
+        faces = [faces[k] for k in first]
+        g = len(faces)
+        gt = np.where(gt >= 0, surf[np.maximum(gt, 0)], -1)
     np_ = len(planes)
     truth_points = np.bincount(gt[gt >= 0], minlength=g)
     # joint histogram (segmented plane, true face), -1 of either as the last row / column
@@ -482,4 +527,4 @@ def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence
         if truth_points[k] >= min_truth_points:
             mine = np.flatnonzero(match == k)
             coverage[k] = joint[mine, k].max() / truth_points[k] if mine.size else 0.0
-    return PlaneQuality(truth_points, coverage, fragments, match, purity, angle, off)
+    return PlaneQuality(truth_points, coverage, fragments, match, purity, angle, off, surf)

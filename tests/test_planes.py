@@ -232,19 +232,50 @@ def test_ransac_finds_the_same_big_planes(room):
         assert p.n_points == len(inl)
         assert np.all(np.abs(inl @ p.normal + p.offset) <= 0.06)
         assert p.offset > 0 and p.voxels.size == 0
-    assert np.array_equal(rs.labels, ransac_planes(pts, max_planes=8, min_points=500).labels)   # seeded
+    sizes = [p.n_points for p in rs.planes]
+    assert sizes == sorted(sizes, reverse=True)
 
 
 def test_flat_scene_sweep():
+    # a static sweep of the simulator's flat (base_link: origin on the floor, sensor at the mount)
     sim3d = pytest.importorskip("tests.sim3d")
     spin = pytest.importorskip("frontends.spin_geometry")
     scene = sim3d.flat(0)
-    drive = sim3d.simulate_drive(scene, [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0)], seed=1)
-    sp = spin.from_message(drive.sweeps[0])
+    pose = (1.2, 1.2, 0.3)
+    msg = sim3d.simulate_sweep(scene, pose, seed=1)
+    sp = spin.from_message(msg)
+    view = msg.mount.matrix()[:3, 3]
     f = voxel_features(sp.points, 0.3)
-    t0 = time.perf_counter()
-    seg = segment_planes(f)
-    assert time.perf_counter() - t0 < 1.0
-    assert len(seg.planes) >= 3
+    seg = segment_planes(f, RegionGrowConfig(viewpoint=tuple(view)))
+    T = np.eye(4)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = pose[:2]
+    q = plane_quality(sp.points, seg.point_labels(f.point_voxel), seg.planes, scene.planes(), pose=T)
+    assert len(seg.planes) >= 5
+    assert np.all(q.match >= 0) and np.all(q.purity > 0.9)
+    assert np.nanmax(q.angle_deg) < 1.0 and np.nanmax(q.offset_err) < 0.02
+    # floor and ceiling: the two biggest, found once, most of their points covered
+    faces = scene.planes()
+    floor = q.surface_of_face[next(k for k, x in enumerate(faces) if x[0][2] == 1 and x[1] == 0.0)]
+    ceiling = q.surface_of_face[next(k for k, x in enumerate(faces) if x[0][2] == -1 and x[1] == 2.6)]
+    assert set(q.match[:2].tolist()) == {floor, ceiling}
+    assert q.fragments[floor] == 1 and q.fragments[ceiling] == 1
+    assert q.coverage[floor] > 0.7 and q.coverage[ceiling] > 0.7
     for p in seg.planes:
-        assert p.rms < 0.05
+        assert p.rms < 0.02 and p.normal @ (view - p.centroid) > 0
+
+
+def test_viewpoint_orients_normals_when_the_frame_origin_is_on_the_floor(room):
+    # base_link-like frame: origin on the floor, the sensor 1.2 m above it
+    pts, _ = room
+    up = np.array([0.0, 0.0, 1.2])
+    f = voxel_features(pts + up, 0.3)
+    seg = segment_planes(f, RegionGrowConfig(viewpoint=tuple(up)))
+    floor = _matches(seg.planes, np.array([0.0, 0.0, 1.0]), 0.0)
+    assert len(floor) == 1 and floor[0].normal[2] > 0.999
+    for p in seg.planes:
+        assert p.normal @ (up - p.centroid) > 0
+    rs = ransac_planes(pts + up, max_planes=3, viewpoint=up)
+    for p in rs.planes:
+        assert p.normal @ (up - p.centroid) > 0
