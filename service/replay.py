@@ -31,7 +31,7 @@ from proto.names import validate_name
 from .carmen import CarmenLog, OdomRecord, ScanRecord
 from .errors import BadInput, DataError, NotReady, ServiceUnavailable, UnknownRobot, ZenlocError
 
-__all__ = ["ReplayResult", "PoseProber", "replay_carmen", "query_one", "query_trajectory",
+__all__ = ["ReplayResult", "PoseProber", "replay_carmen", "replay_messages", "query_one", "query_trajectory",
            "wait_for_service", "error_from_reply"]
 
 log = logging.getLogger("zenloc.replay")
@@ -325,6 +325,127 @@ def _in_log_order(scans: list, stamps) -> Optional[list]:
     return out
 
 
+@dataclass
+class _Streamed:
+    tracker: "_AckTracker"
+    traj: Trajectory2D
+    odom_sent: int
+    scans_sent: int
+    wall_s: float
+    prober: Optional["PoseProber"]
+
+
+def _stream(session: zenoh.Session, robot: str, messages: list, *, sensor: str, realtime: bool, window: int,
+            timeout: float, connect_timeout: float, progress: Optional[Callable[[int, int], None]],
+            probe_latency: bool, probe_period: float, resume: bool) -> _Streamed:
+    """Publish odometry and scans (LaserScan2D or SpinningSweep) in order with ack flow
+    control, then fetch the robot's trajectory. ``resume``: skip what the service holds."""
+    total = sum(not isinstance(m, Odometry2D) for m in messages)
+    tracker = _AckTracker(robot)
+    block = zenoh.CongestionControl.BLOCK  # never let zenoh drop our input under load
+    odom_sent = scans_sent = 0
+    reported = -1
+
+    def report() -> None:
+        nonlocal reported
+        if progress is not None and tracker.acked != reported:
+            reported = tracker.acked
+            progress(reported, total)
+
+    with session.declare_subscriber(keys.ack(robot), tracker.on_ack), \
+            session.declare_subscriber(keys.errors(robot), tracker.on_error), \
+            session.declare_publisher(keys.odom(robot), congestion_control=block) as odom_pub, \
+            session.declare_publisher(keys.scan(robot, sensor), congestion_control=block) as scan_pub:
+        wait_for_service(session, connect_timeout, (odom_pub, scan_pub))
+        if resume:
+            after = _resume_point(session, robot, max(timeout, connect_timeout))
+            if after is not None:
+                messages = [m for m in messages if m.stamp > after]
+        else:
+            _check_fresh(session, robot, connect_timeout)
+        prober = PoseProber(session, robot, probe_period) if probe_latency else None
+        if prober is not None:
+            prober.__enter__()
+        t_start = time.perf_counter()
+        first_stamp = messages[0].stamp if messages else 0.0
+        try:
+            report()
+            for msg in messages:
+                if realtime:
+                    delay = t_start + (msg.stamp - first_stamp) - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                if isinstance(msg, Odometry2D):
+                    odom_pub.put(wire.encode(msg))
+                    odom_sent += 1
+                    continue
+                tracker.wait(window - 1, timeout, report)
+                report()
+                data = wire.encode(msg)
+                tracker.sent(msg.seq)
+                try:
+                    scan_pub.put(data)
+                except zenoh.ZError as exc:
+                    tracker.unsent(msg.seq)
+                    raise ServiceUnavailable(f"cannot publish scan {msg.seq}: {exc}") from None
+                scans_sent += 1
+            tracker.wait(0, timeout, report)  # the last acks
+            report()
+        finally:
+            if prober is not None:
+                prober.stop()
+        wall = time.perf_counter() - t_start
+        traj = query_trajectory(session, robot, timeout)
+    return _Streamed(tracker, traj, odom_sent, scans_sent, wall, prober)
+
+
+def replay_messages(session: zenoh.Session, robot: str, messages, *, sensor: str = "laser",
+                    realtime: bool = False, window: int = 8, timeout: float = 30.0,
+                    connect_timeout: float = 10.0, progress: Optional[Callable[[int, int], None]] = None,
+                    probe_latency: bool = False, probe_period: float = 0.02) -> ReplayResult:
+    """Replay time-ordered proto messages (Odometry2D, LaserScan2D, SpinningSweep) as ``robot``:
+    a simulator's output, another log format. Rows of the result: the accepted scans."""
+    validate_name(robot, "robot")
+    validate_name(sensor, "sensor")
+    if window < 1:
+        raise ValueError("window must be >= 1")
+    messages = list(messages)
+    scans = {m.seq: m for m in messages if not isinstance(m, Odometry2D)}
+    out = _stream(session, robot, messages, sensor=sensor, realtime=realtime, window=window, timeout=timeout,
+                  connect_timeout=connect_timeout, progress=progress, probe_latency=probe_latency,
+                  probe_period=probe_period, resume=False)
+    accepted = [a for a in out.tracker.acks if a.accepted]
+    if len(out.traj) != len(accepted):
+        raise DataError(f"service trajectory has {len(out.traj)} rows but {len(accepted)} scans were accepted")
+    stamps = np.array([scans[a.seq].stamp for a in accepted], dtype=float)
+    data_s = messages[-1].stamp - messages[0].stamp if messages else 0.0
+    return _result(robot, out, len(scans), data_s, stamps, np.full((len(accepted), 3), np.nan), accepted)
+
+
+def _result(robot, out: _Streamed, total: int, data_s: float, stamps, odom_poses, accepted) -> ReplayResult:
+    tracker, prober = out.tracker, out.prober
+    return ReplayResult(
+        robot=robot,
+        scans_total=total,
+        scans_sent=out.scans_sent,
+        scans_acked=len(tracker.acks),
+        scans_refused=len(tracker.acks) - len(accepted),
+        odom_sent=out.odom_sent,
+        wall_s=out.wall_s,
+        data_s=data_s,
+        stamps=np.asarray(stamps, dtype=float),
+        poses=np.asarray(out.traj.poses, dtype=float).reshape(-1, 3),
+        odom_poses=np.asarray(odom_poses, dtype=float).reshape(-1, 3),
+        seqs=np.array([a.seq for a in accepted], dtype=np.int64),
+        processing_ms=np.array([a.processing_ms for a in accepted], dtype=float),
+        errors=list(tracker.errors),
+        errors_dropped=tracker.errors_dropped,
+        pose_latency_ms=None if prober is None else np.array(prober.latencies_ms),
+        pose_probe_errors=0 if prober is None else prober.errors,
+        pose_probe_timeouts=0 if prober is None else prober.timeouts,
+    )
+
+
 def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, realtime: bool = False,
                   window: int = 8, timeout: float = 30.0, connect_timeout: float = 10.0,
                   sensor: str = "laser", progress: Optional[Callable[[int, int], None]] = None,
@@ -345,63 +466,11 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
     by_seq = {r.seq: r for r in scans}
     if len(by_seq) != len(scans):
         raise DataError(f"{log_data.path}: scan seq numbers are not unique")
-    total = len(scans)
-    tracker = _AckTracker(robot)
-    block = zenoh.CongestionControl.BLOCK  # never let zenoh drop our input under load
-    odom_sent = scans_sent = 0
-    reported = -1
-
-    def report() -> None:
-        nonlocal reported
-        if progress is not None and tracker.acked != reported:
-            reported = tracker.acked
-            progress(reported, total)
-
-    with session.declare_subscriber(keys.ack(robot), tracker.on_ack), \
-            session.declare_subscriber(keys.errors(robot), tracker.on_error), \
-            session.declare_publisher(keys.odom(robot), congestion_control=block) as odom_pub, \
-            session.declare_publisher(keys.scan(robot, sensor), congestion_control=block) as scan_pub:
-        wait_for_service(session, connect_timeout, (odom_pub, scan_pub))
-        if resume:
-            after = _resume_point(session, robot, max(timeout, connect_timeout))
-            if after is not None:
-                records = [r for r in records if r.stamp > after]
-        else:
-            _check_fresh(session, robot, connect_timeout)
-        prober = PoseProber(session, robot, probe_period) if probe_latency else None
-        if prober is not None:
-            prober.__enter__()
-        t_start = time.perf_counter()
-        first_stamp = records[0].stamp if records else 0.0
-        try:
-            report()
-            for rec in records:
-                if realtime:
-                    delay = t_start + (rec.stamp - first_stamp) - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                if isinstance(rec, OdomRecord):
-                    odom_pub.put(wire.encode(_odometry(rec)))
-                    odom_sent += 1
-                    continue
-                tracker.wait(window - 1, timeout, report)
-                report()
-                data = wire.encode(_scan(rec, sensor))
-                tracker.sent(rec.seq)
-                try:
-                    scan_pub.put(data)
-                except zenoh.ZError as exc:
-                    tracker.unsent(rec.seq)
-                    raise ServiceUnavailable(f"cannot publish scan {rec.seq}: {exc}") from None
-                scans_sent += 1
-            tracker.wait(0, timeout, report)  # the last acks
-            report()
-        finally:
-            if prober is not None:
-                prober.stop()
-        wall = time.perf_counter() - t_start
-        traj = query_trajectory(session, robot, timeout)
-
+    messages = [_odometry(r) if isinstance(r, OdomRecord) else _scan(r, sensor) for r in records]
+    out = _stream(session, robot, messages, sensor=sensor, realtime=realtime, window=window, timeout=timeout,
+                  connect_timeout=connect_timeout, progress=progress, probe_latency=probe_latency,
+                  probe_period=probe_period, resume=resume)
+    tracker, traj = out.tracker, out.traj
     accepted = [a for a in tracker.acks if a.accepted]
     if resume:  # the trajectory also holds scans stored before: take them all, by stamp
         held = _in_log_order(scans, traj.stamps)
@@ -417,23 +486,6 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
     if len(accepted) and not np.allclose(traj.stamps, sent_stamps, rtol=0, atol=1e-6):
         raise DataError("service trajectory stamps do not match the accepted scans (another sender on "
                         f"robot {robot!r}?)")
-    return ReplayResult(
-        robot=robot,
-        scans_total=total,
-        scans_sent=scans_sent,
-        scans_acked=len(tracker.acks),
-        scans_refused=len(tracker.acks) - len(accepted),
-        odom_sent=odom_sent,
-        wall_s=wall,
-        data_s=log_data.duration,
-        stamps=np.array([by_seq[a.seq].stamp_written for a in accepted], dtype=float),
-        poses=np.asarray(traj.poses, dtype=float).reshape(-1, 3),
-        odom_poses=np.array([by_seq[a.seq].odom for a in accepted], dtype=float).reshape(-1, 3),
-        seqs=np.array([a.seq for a in accepted], dtype=np.int64),
-        processing_ms=np.array([a.processing_ms for a in accepted], dtype=float),
-        errors=list(tracker.errors),
-        errors_dropped=tracker.errors_dropped,
-        pose_latency_ms=None if prober is None else np.array(prober.latencies_ms),
-        pose_probe_errors=0 if prober is None else prober.errors,
-        pose_probe_timeouts=0 if prober is None else prober.timeouts,
-    )
+    return _result(robot, out, len(scans), log_data.duration,
+                   [by_seq[a.seq].stamp_written for a in accepted],
+                   np.array([by_seq[a.seq].odom for a in accepted], dtype=float), accepted)

@@ -161,7 +161,7 @@ def test_second_laser_is_refused_with_a_clear_message(harness):
     h.send("r1", scan(1))
     h.put(keys.scan("r1", "rear_laser"), wire.encode(scan(2)))
     err = errors.wait_count(1)[0]
-    assert err.code == "validation" and "only one 2D laser" in err.message and "rear_laser" in err.message
+    assert err.code == "validation" and "only one laser per robot" in err.message and "rear_laser" in err.message
     assert err.key == "zenloc/r1/scan/rear_laser" and err.seq == 2
     got = acks.wait_count(2)
     # refused at the door, so acked before the queued scan 1
