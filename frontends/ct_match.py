@@ -64,7 +64,7 @@ class CTMatchConfig(BaseModel):
     # The pairs' noise model ignores that neighbouring pairs share errors (voxel
     # discretization, the interpolation model): this factor, measured on the simulator
     # (benchmarks/bench_sweeps.py, NEES), makes the covariance match the spread of the errors.
-    covariance_scale: float = Field(4.0, gt=0)
+    covariance_scale: float = Field(1.0, gt=0)
 
 
 @dataclass(frozen=True)
