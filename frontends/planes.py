@@ -20,7 +20,14 @@ Region growing (``segment_planes``) works on the voxels of ``voxel_features``:
    eigenvector of the pooled scatter (the sum of every member's count-weighted second
    moment about the common centroid), not an average of the voxel normals;
 5. stop after ``max_failures`` consecutive failed seeds (endpoint test failed, or the
-   region was too small), when no free planar voxel is left, or at ``max_planes``.
+   region was too small), when no free planar voxel is left, or at ``max_planes``;
+6. planes that agree and lie at most ``merge_gap`` voxels apart (one surface split by a
+   band of sparse, non-planar voxels) are merged and refitted.
+
+Beyond the paper, ``grow_nonplanar`` lets the growth take non-planar voxels whose points
+lie on the region's plane: a spinning laser's scanlines are ~3 deg apart, so beyond a few
+metres a voxel often holds one scanline and is line-like, not planar (on flat() sweeps
+this raises the points covered from ~77 % to ~88 %; benchmarks/bench_planes.py).
 
 Normals point towards the sensor origin (0, 0, 0) of the input frame (``viewpoint``
 when the input frame's origin is elsewhere, e.g. base_link on the floor).
@@ -85,6 +92,11 @@ class RegionGrowConfig(BaseModel):
                                   description="a joining voxel's normal within this of the region's mean normal (deg)")
     grow_distance: float = Field(0.05, gt=0,
                                  description="a joining voxel's centroid within this of the region's plane (m)")
+    grow_nonplanar: bool = Field(False, description="also grow over non-planar voxels (e.g. a single scanline "
+                                 "far away, line-like) whose points lie on the region's plane; off: the paper's "
+                                 "planar voxels only")
+    nonplanar_rms: float = Field(0.02, gt=0, description="with grow_nonplanar: largest RMS spread of a non-planar "
+                                 "voxel's points along the region's normal (m)")
     min_voxels: int = Field(6, ge=1, description="smallest region kept as a plane (voxels)")
     merge_gap: int = Field(2, ge=0, description="merge two planes that agree (grow angle and distance) and whose "
                            "voxels are at most this many voxels apart; 0: no merging (voxels)")
@@ -211,7 +223,7 @@ def segment_planes(features: VoxelFeatures, config: RegionGrowConfig = RegionGro
         failures += first
         tried += first + 1
         region = _grow(int(seeds[first]), look, normals, mean, count, f.scatter, planar, labels,
-                       cos_grow, cfg.grow_distance)
+                       cos_grow, cfg.grow_distance, cfg.nonplanar_rms if cfg.grow_nonplanar else None)
         if region.size >= cfg.min_voxels:
             labels[region] = len(regions)
             regions.append(region)
@@ -231,8 +243,12 @@ def segment_planes(features: VoxelFeatures, config: RegionGrowConfig = RegionGro
 
 
 def _grow(seed: int, look: neighbour_lookup, normals, mean, count, scatter, planar, labels,
-          cos_grow: float, max_dist: float) -> np.ndarray:
-    """Breadth-first region from ``seed``, one frontier per round; members get label -2."""
+          cos_grow: float, max_dist: float, thin: float | None = None) -> np.ndarray:
+    """Breadth-first region from ``seed``, one frontier per round; members get label -2.
+
+    thin: also take non-planar voxels whose centroid passes the distance test and whose
+    points' RMS spread along the region's normal is at most ``thin`` (their own normal
+    means nothing, so they do not enter the mean normal)."""
     ref = mean[seed]
     n_ref = normals[seed]
     # running sums about the seed centroid ref: N, sum n (mu - ref), sum n (S + (mu-ref)(mu-ref)^T),
@@ -251,12 +267,19 @@ def _grow(seed: int, look: neighbour_lookup, normals, mean, count, scatter, plan
         c_world = ref + c
         cand = look.neighbours(frontier).ravel()
         cand = np.unique(cand[cand >= 0])
-        cand = cand[planar[cand] & (labels[cand] == -1)]
+        free = labels[cand] == -1
+        cand = cand[free & planar[cand]] if thin is None else cand[free]
         if cand.size == 0:
             break
+        pl = planar[cand]
         nc = normals[cand]
         dots = nc @ n_avg
-        keep = (np.abs(dots) >= cos_grow) & (np.abs((mean[cand] - c_world) @ pn) <= max_dist)
+        near = np.abs((mean[cand] - c_world) @ pn) <= max_dist
+        flat = pl & (np.abs(dots) >= cos_grow) & near
+        keep = flat
+        if thin is not None:
+            spread = np.einsum("i,kij,j->k", pn, scatter[cand], pn)
+            keep = flat | (~pl & near & (spread <= thin * thin))
         frontier = cand[keep]
         if frontier.size == 0:
             break
@@ -267,7 +290,7 @@ def _grow(seed: int, look: neighbour_lookup, normals, mean, count, scatter, plan
         n_tot += wts.sum()
         s1 += wts @ dmu
         s2 += np.einsum("k,kij->ij", wts, scatter[frontier]) + np.einsum("k,ki,kj->ij", wts, dmu, dmu)
-        nsum += (wts * np.sign(dots[keep])) @ nc[keep]
+        nsum += (count[cand[flat]] * np.sign(dots[flat])) @ nc[flat]
     return np.concatenate(members)
 
 
@@ -461,7 +484,8 @@ def coplanar_surfaces(truth: Sequence[Any], gap: float = 0.05) -> np.ndarray:
 
 def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence[Plane], truth: Sequence[Any],
                   *, pose: np.ndarray | None = None, tolerance: float = 0.05, margin: float = 0.05,
-                  min_truth_points: int = 200, join_coplanar: float | None = 0.05) -> PlaneQuality:
+                  min_truth_points: int = 200, join_coplanar: float | None = 0.05,
+                  min_extent: float = 0.0) -> PlaneQuality:
     """Coverage of the true faces and purity / angle / offset error of the segmented planes.
 
     points (N, 3) and planes in the sensor frame, point_labels (N,) plane per point (-1 none);
@@ -470,7 +494,10 @@ def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence
     A point lies on a face when within ``tolerance`` of its plane and ``margin`` of its box
     (the nearest such face when several qualify). With ``join_coplanar`` (a gap in metres)
     touching coplanar faces count as one true plane (coplanar_surfaces); the per-truth
-    arrays are then per surface.
+    arrays are then per surface. A true plane counts as seen (has a coverage) when it has
+    ``min_truth_points`` points and its box's second largest side is ``min_extent`` or more
+    (a 4 cm table edge or a 2 cm board is no plane at 0.3 m voxels; its points still count
+    against the purity of planes that take them).
     """
     pts = np.asarray(points, float)
     lab = np.asarray(point_labels, np.int64)
@@ -487,12 +514,19 @@ def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence
         gt[inside] = k
         best[inside] = r[inside]
     surf = np.arange(g)
+    lo_all = np.array([x[2] for x in faces]).reshape(-1, 3)
+    hi_all = np.array([x[3] for x in faces]).reshape(-1, 3)
     if join_coplanar is not None and g:
         surf = coplanar_surfaces(truth, join_coplanar)
         first = np.unique(surf, return_index=True)[1]
         faces = [faces[k] for k in first]
         g = len(faces)
         gt = np.where(gt >= 0, surf[np.maximum(gt, 0)], -1)
+    size = np.zeros(g)
+    for k in range(g):
+        members = surf == k
+        side = np.sort(hi_all[members].max(axis=0) - lo_all[members].min(axis=0))
+        size[k] = side[1]
     np_ = len(planes)
     truth_points = np.bincount(gt[gt >= 0], minlength=g)
     # joint histogram (segmented plane, true face), -1 of either as the last row / column
@@ -524,7 +558,7 @@ def plane_quality(points: np.ndarray, point_labels: np.ndarray, planes: Sequence
     fragments = np.zeros(g, np.int64)
     for k in range(g):
         fragments[k] = int((match == k).sum())
-        if truth_points[k] >= min_truth_points:
+        if truth_points[k] >= min_truth_points and size[k] >= min_extent:
             mine = np.flatnonzero(match == k)
             coverage[k] = joint[mine, k].max() / truth_points[k] if mine.size else 0.0
     return PlaneQuality(truth_points, coverage, fragments, match, purity, angle, off, surf)

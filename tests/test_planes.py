@@ -279,3 +279,36 @@ def test_viewpoint_orients_normals_when_the_frame_origin_is_on_the_floor(room):
     rs = ransac_planes(pts + up, max_planes=3, viewpoint=up)
     for p in rs.planes:
         assert p.normal @ (up - p.centroid) > 0
+
+
+def test_grow_nonplanar_covers_more_of_a_sweep_and_stays_pure():
+    sim3d = pytest.importorskip("tests.sim3d")
+    spin = pytest.importorskip("frontends.spin_geometry")
+    scene = sim3d.flat(0)
+    pose = (4.6, 2.5, np.pi)
+    msg = sim3d.simulate_sweep(scene, pose, seed=2)
+    sp = spin.from_message(msg)
+    view = tuple(msg.mount.matrix()[:3, 3])
+    f = voxel_features(sp.points, 0.3)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(pose[2]), -np.sin(pose[2])], [np.sin(pose[2]), np.cos(pose[2])]]
+    T[:2, 3] = pose[:2]
+    cov = {}
+    for on in (False, True):
+        seg = segment_planes(f, RegionGrowConfig(viewpoint=view, grow_nonplanar=on))
+        q = plane_quality(sp.points, seg.point_labels(f.point_voxel), seg.planes, scene.planes(), pose=T,
+                          min_extent=0.5)
+        assert np.all(q.purity > 0.9) and np.nanmax(q.angle_deg) < 2.0
+        got = np.nan_to_num(q.coverage[q.seen])
+        cov[on] = (got * q.truth_points[q.seen]).sum() / q.truth_points[q.seen].sum()
+        members = np.concatenate([p.voxels for p in seg.planes])
+        assert f.planar[members].all() != on          # the option takes non-planar voxels too
+    assert cov[True] > cov[False] + 0.05, cov
+
+
+def test_grow_nonplanar_on_the_room(room):
+    _, f = room
+    seg = segment_planes(f, RegionGrowConfig(grow_nonplanar=True), rng=np.random.default_rng(0))
+    assert len(seg.planes) == 7
+    for n, d, _, _ in room_truth():
+        assert len(_matches(seg.planes, n, d)) == 1, (n, d)
