@@ -30,7 +30,7 @@ class Sweep3DConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     match: CTMatchConfig = CTMatchConfig()
     max_range: float = Field(30.0, gt=0, description="m: farther returns are dropped (the seed's Hokuyo reaches 30 m)")
-    min_return_fraction: float = Field(0.25, gt=0, lt=1, description="fewer returns than this: 'sparse'")
+    min_return_fraction: float = Field(0.5, gt=0, lt=1, description="fewer returns than this share of the beams: 'sparse'")
     odometry_sigma: tuple[float, float] = Field((0.05, 0.1), description="fallback factor noise per m / per rad")
 
 
