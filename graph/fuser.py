@@ -38,6 +38,7 @@ class PoseFuser:
         self.stamp: float | None = None
         self.odom: np.ndarray | None = None
         self.softened = 0
+        self._since = (0.0, 0.0)   # distance and rotation odometry moved since the last correction
 
     @property
     def pose(self) -> np.ndarray:
@@ -59,9 +60,16 @@ class PoseFuser:
             G = tangent_to_world(th)
             cfg = self.config
             d, a = float(np.hypot(delta[0], delta[1])), abs(float(delta[2]))
-            st = cfg.trans_noise_per_m * d
-            sr = cfg.rot_noise_per_rad * a + cfg.rot_noise_per_m * d
-            Q = G @ np.diag([st * st, st * st, sr * sr]) @ G.T + np.diag(np.square(cfg.floor_sigma)) * 1e-2
+            # Odometry's error is mostly systematic (a wheel radius, a turn scale): it grows with
+            # the motion since the last correction, not with its square root over the messages.
+            # Each step adds what makes the total variance (k * motion so far)^2, however
+            # finely the motion is sampled (50 Hz odometry between 1.4 s sweeps).
+            D, A = self._since
+            st2 = cfg.trans_noise_per_m ** 2 * ((D + d) ** 2 - D ** 2)
+            sr2 = (cfg.rot_noise_per_rad * (A + a) + cfg.rot_noise_per_m * (D + d)) ** 2 \
+                - (cfg.rot_noise_per_rad * A + cfg.rot_noise_per_m * D) ** 2
+            self._since = (D + d, A + a)
+            Q = G @ np.diag([st2, st2, sr2]) @ G.T + np.diag(np.square(cfg.floor_sigma)) * 1e-2
             self.ekf.F, self.ekf.Q = F, Q
             x_new = compose(self.ekf.x, delta)
             self.ekf.predict()              # P <- F P F^T + Q (x is overwritten below)
@@ -80,6 +88,7 @@ class PoseFuser:
             self.ekf.P = R + np.diag(np.square(self.config.floor_sigma))
             self.initialized = True
             return True
+        self._since = (0.0, 0.0)
         y = z - self.ekf.x
         y[2] = wrap(y[2])
         S = self.ekf.P + R
