@@ -594,6 +594,9 @@ class RobotStatus(_Model):
     loop_closures_violated: Count = 0
     localized: bool = Field(False, description="localization mode: the robot has a fix on the map")
     relocalizations: Count = Field(0, description="localization mode: fixes found by searching the map")
+    degenerate_scans: Count = Field(0, description="scans (sweeps) whose match left a direction to odometry "
+                                                   "(a corridor): their factor's covariance is wide along it")
+    sparse_scans: Count = Field(0, description="scans (sweeps) with returns on fewer than half of their beams")
     errors_by_code: dict[CodeName, Count] = Field(default_factory=dict)
 
 

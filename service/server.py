@@ -297,6 +297,8 @@ class _Robot:
                 loop_closures_violated=self.extras.get("loops_violated", 0),
                 localized=self.extras.get("localized", False),
                 relocalizations=self.extras.get("relocalizations", 0),
+                degenerate_scans=self.extras.get("degenerate_scans", 0),
+                sparse_scans=self.extras.get("sparse_scans", 0),
                 errors_by_code=dict(self.errors_by_code),
             )
 
@@ -403,7 +405,8 @@ class _Robot:
             self.counts["loops_accepted"] = out["loops_accepted"]
             self.counts["loops_rejected"] = out["loops_rejected"]
             self.extras = {k: out[k] for k in ("mode", "localized", "relocalizations", "loops_pending",
-                                               "loop_precision", "loops_violated") if k in out}
+                                               "loop_precision", "loops_violated", "degenerate_scans",
+                                               "sparse_scans") if k in out}
         self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out["processing_ms"])
 
     def resume(self) -> None:

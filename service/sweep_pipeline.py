@@ -18,11 +18,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.ct_match import CTMatchConfig, TimedCloud, match_sweeps, se2_to_matrix
 from frontends.factors import RelativePoseFactor
+from frontends.plane_localize import PlaneLocalizeResult, PlaneLocalizer, PlaneLocalizerConfig, PlaneMap
+from frontends.planes import Plane, RegionGrowConfig, segment_planes
 from frontends.se2 import between, compose
 from frontends.sweep3d import Sweep3DConfig, SweepFrontend, SweepResult
+from frontends.voxel_features import voxel_features
 from graph.fuser import FuserConfig, PoseFuser
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
+from .errors import NotReady
 from .odom_buffer import PoseHistory
 from .pipeline import OdometryFusion, ScanOutcome
 
@@ -49,6 +53,9 @@ class SweepPipelineConfig(BaseModel):
     neighbours: NeighbourSweepConfig = NeighbourSweepConfig()
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
     keep_points: int = Field(20000, ge=0, description="deskewed points kept per keyframe (map, neighbours)")
+    # the planes of each deskewed sweep: the robot's plane map, searched by relocalization
+    planes: RegionGrowConfig = RegionGrowConfig()
+    localizer: PlaneLocalizerConfig = PlaneLocalizerConfig()
 
 
 @dataclass
@@ -57,6 +64,7 @@ class SweepKeyframe:
     stamp: float
     cloud: TimedCloud          # deskewed, strided to keep_points: one rigid "line"
     flags: tuple[str, ...]
+    planes: list[Plane]        # segmented from the deskewed sweep, in its base frame
 
 
 @dataclass(frozen=True)
@@ -87,6 +95,7 @@ class SweepPipeline(OdometryFusion):
         self.flag_counts: dict[str, int] = {}
         self.last_result: SweepResult | None = None
         self.journal = None
+        self._plane_map: tuple[int, PlaneMap] | None = None     # (keyframes it holds, map)
 
     def _odom_at(self, t: float) -> np.ndarray:
         found = self.odometry.at(t)
@@ -95,8 +104,9 @@ class SweepPipeline(OdometryFusion):
         # outside the buffered span: hold the nearest end (a sweep may start before odometry)
         return self.odometry.poses[0] if t < self.odometry.stamps[0] else self.odometry.latest[1]
 
-    def add_sweep(self, stamp: float, sweep, odom_pose=None) -> ScanOutcome:
-        """sweep: frontends.spin_geometry.SweepPoints (points at their own times, per-line stamps)."""
+    def add_sweep(self, stamp: float, sweep, odom_pose=None, viewpoint=(0.1, 0.0, 1.0)) -> ScanOutcome:
+        """sweep: frontends.spin_geometry.SweepPoints (points at their own times, per-line stamps);
+        viewpoint: the laser in base_link (m): the planes' normals face it."""
         t0 = time.perf_counter()
         odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(sweep, self._odom_at)
@@ -113,7 +123,8 @@ class SweepPipeline(OdometryFusion):
         if self.config.neighbours.enabled and self.keyframes:
             factors.extend(self._neighbour_factors(result.key, cloud, initial))
         self.graph.add_keyframe(result.key, stamp, initial, factors)
-        self.keyframes.append(SweepKeyframe(result.key, stamp, cloud, result.flags))
+        self.keyframes.append(SweepKeyframe(result.key, stamp, cloud, result.flags,
+                                            self._planes(result.deskewed, viewpoint)))
         self.graph.add_scan(stamp, result.key, np.zeros(3))
         pose, world_cov = self._place(self.graph.pose(result.key), self.graph.marginal_covariance(result.key),
                                       _Local(np.zeros(3), np.zeros((3, 3))), odom_pose, stamp)
@@ -121,6 +132,25 @@ class SweepPipeline(OdometryFusion):
         self.last_result = result
         return ScanOutcome(stamp, pose, world_cov, result.key, 0, 0, result.match is not None,
                            (time.perf_counter() - t0) * 1e3)
+
+    def _planes(self, points: np.ndarray, viewpoint) -> list[Plane]:
+        f = voxel_features(points, 0.3)
+        cfg = self.config.planes.model_copy(update={"viewpoint": tuple(float(v) for v in viewpoint)})
+        return segment_planes(f, cfg).planes
+
+    def relocalize(self, hint=None, hint_covariance=None) -> PlaneLocalizeResult:
+        """Where the latest sweep lies on the plane map of the sweeps before it (the graph's
+        poses), searched over the whole map or within the hint. Reports; moves nothing."""
+        if len(self.keyframes) < 2:
+            raise NotReady(f"robot {self.name!r} has {len(self.keyframes)} sweeps: no map to search yet")
+        n = len(self.keyframes) - 1
+        if self._plane_map is None or self._plane_map[0] != n:
+            poses = self.graph.poses(fresh=True)
+            self._plane_map = (n, PlaneMap.from_sweeps([(poses[i], kf.planes)
+                                                        for i, kf in enumerate(self.keyframes[:n])]))
+        prior = None if hint is None else (np.asarray(hint, float), np.asarray(hint_covariance, float))
+        localizer = PlaneLocalizer(self._plane_map[1], self.config.localizer)
+        return localizer.localize(self.keyframes[-1].planes, prior)
 
     def _keyframe_cloud(self, result: SweepResult) -> TimedCloud:
         pts = result.deskewed

@@ -76,18 +76,19 @@ class LocalBackend:
             sweep_pipe.fused, sweep_pipe._last_odom_stamp = pipe.fused, pipe._last_odom_stamp
             sweep_pipe.odom_processed = pipe.odom_processed
             self.pipeline = pipe = sweep_pipe
-        out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range))
-        flags = pipe.last_result.flags
+        out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range),
+                             viewpoint=tuple((msg.mount.matrix() @ msg.laser.matrix())[:3, 3]))
         return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
                 "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
                 "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
-                "sweep_flags": list(flags)}
+                "degenerate_scans": pipe.flag_counts.get("degenerate", 0),
+                "sparse_scans": pipe.flag_counts.get("sparse", 0)}
 
     def _report(self) -> dict:
         """Status extras: loop precision (refreshed when the loops change, or every 200 scans:
         it re-reads the whole estimate) or, when localizing, the fix."""
         pipe = self.pipeline
-        if hasattr(pipe, "relocalize"):
+        if hasattr(pipe, "localized"):
             return {"mode": "localization", "localized": bool(pipe.localized),
                     "relocalizations": int(pipe.relocalizations)}
         report = getattr(pipe, "loop_report", None)
@@ -123,6 +124,9 @@ class LocalBackend:
 
         pipe = self.pipeline
         if not isinstance(pipe, RobotPipeline):
+            if hasattr(pipe, "add_sweep"):
+                raise BadInput(f"robot {pipe.name!r} maps with a spinning laser: map files hold 2D laser maps "
+                               "only, for now")
             raise BadInput(f"robot {pipe.name!r} localizes on a saved map: it makes no map of its own")
         if not len(pipe.graph):
             raise NotReady(f"robot {pipe.name!r} has no keyframes yet")
@@ -139,9 +143,11 @@ class LocalBackend:
                            "(serve --map FILE): there is no saved map to search")
         cov = None if hint is None else np.diag([sigma_xy ** 2, sigma_xy ** 2, sigma_theta ** 2])
         r = pipe.relocalize(None if hint is None else np.asarray(hint, float), cov)
-        B = tangent_to_world(float(r.pose[2]))  # the wire's covariances are world-additive
-        return {"success": bool(r.success), "pose": np.asarray(r.pose, float),
-                "covariance": B @ np.asarray(r.covariance, float) @ B.T,
+        pose, cov = np.asarray(r.pose, float), np.asarray(r.covariance, float)
+        if not (np.isfinite(pose).all() and np.isfinite(cov).all()):   # a failure with no guess at all
+            pose, cov = np.zeros(3), np.diag([1e6, 1e6, 1e2])
+        B = tangent_to_world(float(pose[2]))  # the wire's covariances are world-additive
+        return {"success": bool(r.success), "pose": pose, "covariance": B @ cov @ B.T,
                 "score": float(r.score), "confidence": float(r.confidence), "reason": r.reason,
                 "seconds": float(r.seconds), "candidates": int(r.candidates_tried),
                 "stamp": float(pipe._last_scan_stamp)}

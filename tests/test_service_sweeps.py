@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from proto import keys, wire
-from proto.models import ErrorReply, Odometry2D, PoseEstimate2D
+from proto.models import ErrorReply, Odometry2D, PoseEstimate2D, RelocalizeResult2D
 from service.replay import query_one, replay_messages
 from service.server import ZenlocService
 from service.session import loopback_pair, open_session
@@ -32,6 +32,11 @@ def test_a_drive_of_sweeps_through_the_service():
         last = drive.odom_stamps[-1]   # odometry after the last sweep is not acked: wait for it
         assert wait_until(lambda: query_one(session, keys.pose("spinner"), PoseEstimate2D).stamp >= last - 1e-6)
         pose = query_one(session, keys.pose("spinner"), PoseEstimate2D)
+        # the latest sweep searched on the plane map of those before it: near the truth, or a reason
+        t = drive.sweep_truth[-1]
+        near = query_one(session, keys.relocalize("spinner") + f"?x={t[0] + 0.3}&y={t[1] - 0.2}&theta={t[2]}"
+                         "&sigma_xy=0.5&sigma_theta=0.2", RelocalizeResult2D, timeout=30)
+        blind = query_one(session, keys.relocalize("spinner"), RelocalizeResult2D, timeout=30)
     assert res.scans_sent == res.scans_acked == len(drive.sweeps) == status.scans_processed
     assert res.scans_refused == 0 and res.errors == [] and status.keyframes == len(drive.sweeps)
     truth = drive.truth_at(res.stamps)
@@ -41,6 +46,12 @@ def test_a_drive_of_sweeps_through_the_service():
     assert pose.stamp == pytest.approx(drive.odom_stamps[-1])
     assert np.hypot(*(np.array([pose.x, pose.y]) - drive.truth_at(pose.stamp)[:2])) < 0.05
     assert np.all(np.linalg.eigvalsh(pose.covariance) > 0)
+    assert near.success and np.hypot(near.pose.x - t[0], near.pose.y - t[1]) < 0.05, near
+    assert near.seconds < 2.0
+    if blind.success:     # the flat's rooms look alike: failing is allowed, a wrong answer is not
+        assert np.hypot(blind.pose.x - t[0], blind.pose.y - t[1]) < 0.1
+    else:
+        assert blind.reason
 
 
 def test_a_2d_robot_sending_a_sweep_gets_a_clear_error():
