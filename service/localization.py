@@ -28,11 +28,10 @@ from frontends.map_reference import MapMatchConfig, MapReference
 from frontends.relocalize import RelocalizeResult, Relocalizer, RelocalizerConfig
 from frontends.scan2d import make_scan_points
 from frontends.se2 import compose, inverse, tangent_error
-from graph.fuser import FuserConfig, PoseFuser
+from graph.fuser import FuserConfig
 from graph.window import SlidingWindow2D, WindowConfig
 
 from .errors import NotReady
-from .odom_buffer import PoseHistory
 from .pipeline import OdometryFusion, ScanOutcome
 from .store import StoredMap, read_map
 
@@ -70,9 +69,7 @@ class LocalizationPipeline(OdometryFusion):
         self.relocalizer = Relocalizer(poses, scans, cfg.relocalizer)
         self.frontend = Laser2DFrontend(cfg.laser)
         self.window = SlidingWindow2D(cfg.window)
-        self.fuser = PoseFuser(cfg.fuser)
-        self.odometry = PoseHistory()
-        self.fused = PoseHistory()
+        self._init_fusion(cfg.fuser)
         self.localized = False
         self.misses = 0
         self.relocalizations = 0
@@ -80,19 +77,15 @@ class LocalizationPipeline(OdometryFusion):
         self.map_matches = 0
         self.map_rejected = 0
         self.scans_processed = 0
-        self.odom_processed = 0
         self.loops_accepted = self.loops_rejected = 0  # none: the map is frozen
         self._hint: tuple[np.ndarray, np.ndarray] | None = None  # a start prior given by a query
         self._last_points: np.ndarray | None = None
-        self._last_scan_stamp = -np.inf
-        self._last_odom_stamp = -np.inf
         self._anchor_key: int | None = None
         # trajectory: rows (stamp, key, relative); node poses frozen once they leave the window
         self._stamps: list[float] = []
         self._rows: list[int] = []
         self._relative: list[np.ndarray] = []
         self._node_pose: dict[int, np.ndarray] = {}
-        self._global_cov = np.zeros((3, 3))
         self.journal: Callable | None = None
         self.update_ms: list[float] = []   # per scan
 

@@ -82,6 +82,16 @@ class OdometryFusion:
     published covariance, map frame).
     """
 
+    def _init_fusion(self, config: FuserConfig) -> None:
+        """The fusion state every pipeline starts with."""
+        self.fuser = PoseFuser(config)
+        self.odometry = PoseHistory()
+        self.fused = PoseHistory()
+        self._global_cov = np.zeros((3, 3))
+        self._last_scan_stamp = -np.inf
+        self._last_odom_stamp = -np.inf
+        self.odom_processed = 0
+
     def add_odometry(self, stamp: float, pose) -> tuple[np.ndarray, np.ndarray]:
         if stamp < self._last_odom_stamp:
             raise TimeBackwards(f"odometry stamp {stamp:.6f} is before the previous {self._last_odom_stamp:.6f}")
@@ -142,15 +152,10 @@ class RobotPipeline(OdometryFusion):
         self.graph = PoseGraph2D(self.config.graph)
         self.verifier = LoopVerifier(self.config.loop)
         self.consistency = LoopConsistency(self.config.consistency)
-        self.fuser = PoseFuser(self.config.fuser)
-        self.odometry = PoseHistory()
-        self.fused = PoseHistory()
+        self._init_fusion(self.config.fuser)
         self.keyframes: list[_KeyframeRecord] = []
         self._path_length: list[float] = []
         self._anchor_cov = np.zeros((3, 3))
-        self._global_cov = np.zeros((3, 3))
-        self._last_scan_stamp = -np.inf
-        self._last_odom_stamp = -np.inf
         self.loops_accepted = 0
         self.loops_rejected = 0
         self.loop_log: list | None = None  # set to a list to record every verification
@@ -158,7 +163,6 @@ class RobotPipeline(OdometryFusion):
         # scan is acknowledged): the durable store's hook (service/durable.py)
         self.journal: Callable[["RobotPipeline"], None] | None = None
         self.scans_processed = 0
-        self.odom_processed = 0
 
     # -- scans: the local match, the graph, the loops, the correction ------------------------
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> ScanOutcome:

@@ -23,11 +23,10 @@ from frontends.planes import Plane, RegionGrowConfig, segment_planes
 from frontends.se2 import between, compose
 from frontends.sweep3d import Sweep3DConfig, SweepFrontend, SweepResult
 from frontends.voxel_features import voxel_features
-from graph.fuser import FuserConfig, PoseFuser
+from graph.fuser import FuserConfig
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
 from .errors import NotReady
-from .odom_buffer import PoseHistory
 from .pipeline import OdometryFusion, ScanOutcome
 
 
@@ -81,15 +80,9 @@ class SweepPipeline(OdometryFusion):
         self.config = config or SweepPipelineConfig()
         self.frontend = SweepFrontend(self.config.sweep)
         self.graph = PoseGraph2D(self.config.graph)
-        self.fuser = PoseFuser(self.config.fuser)
-        self.odometry = PoseHistory()
-        self.fused = PoseHistory()
+        self._init_fusion(self.config.fuser)
         self.keyframes: list[SweepKeyframe] = []
-        self._global_cov = np.zeros((3, 3))
-        self._last_scan_stamp = -np.inf
-        self._last_odom_stamp = -np.inf
         self.scans_processed = 0
-        self.odom_processed = 0
         self.loops_accepted = 0
         self.loops_rejected = 0
         self.flag_counts: dict[str, int] = {}
