@@ -39,6 +39,10 @@ __all__ = [
     "POSE_QUERY_ALL",
     "TRAJECTORY_QUERY_ALL",
     "ROBOT_STATUS_ALL",
+    "EXPLORE_QUERY_ALL",
+    "PLAN_QUERY_ALL",
+    "explore",
+    "plan",
     "ParsedKey",
     "odom",
     "scan",
@@ -57,8 +61,10 @@ __all__ = [
 
 PREFIX = "zenloc"
 
-Kind = Literal["odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize"]
-KINDS: tuple[str, ...] = ("odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize")
+Kind = Literal["odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize", "explore",
+               "plan"]
+KINDS: tuple[str, ...] = ("odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize",
+                          "explore", "plan")
 # kinds that are a single chunk after the robot (scan takes a sensor chunk)
 _ROBOT_LEAF_KINDS = frozenset(KINDS) - {"scan"}
 
@@ -73,6 +79,8 @@ TRAJECTORY_QUERY_ALL = f"{PREFIX}/*/trajectory"
 ROBOT_STATUS_ALL = f"{PREFIX}/*/status"
 MAP_QUERY_ALL = f"{PREFIX}/*/map"
 RELOCALIZE_QUERY_ALL = f"{PREFIX}/*/relocalize"
+EXPLORE_QUERY_ALL = f"{PREFIX}/*/explore"
+PLAN_QUERY_ALL = f"{PREFIX}/*/plan"
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +132,14 @@ def map(robot: str) -> str:  # noqa: A001 - the key's name
 
 def relocalize(robot: str) -> str:
     return _robot_key(robot, "relocalize")
+
+
+def explore(robot: str) -> str:
+    return _robot_key(robot, "explore")
+
+
+def plan(robot: str) -> str:
+    return _robot_key(robot, "plan")
 
 
 def parse(key: str) -> ParsedKey:

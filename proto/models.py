@@ -56,6 +56,16 @@ __all__ = [
     "RelocalizeQuery",
     "RelocalizeResult2D",
     "parse_relocalize_query",
+    "LineLaserScanner",
+    "TurntableFrame",
+    "TraversabilityMap",
+    "GRID_CODES",
+    "PlanQuery",
+    "Path2D",
+    "ExploreTarget",
+    "MapQuery",
+    "parse_plan_query",
+    "parse_map_query",
 ]
 
 MAX_BEAMS = 8192
@@ -680,10 +690,12 @@ class RelocalizeResult2D(_Model):
     candidates: Count = 0
 
 
-def parse_relocalize_query(parameters: str) -> RelocalizeQuery:
-    """Parse "x=..;y=..;theta=..[;sigma_xy=..;sigma_theta=..]" ("" = the whole map); strict."""
+def _parse_parameters(model: type, parameters: str):
+    """A query's "a=..;b=.." (or "&"-separated) parameters as ``model``; strict: unknown,
+    empty or repeated names are refused (names starting with "_" are zenoh's own)."""
+    what = model.__name__
     if not isinstance(parameters, str):
-        raise ValidationFailed("invalid RelocalizeQuery: parameters must be str")
+        raise ValidationFailed(f"invalid {what}: parameters must be str")
     fields: dict[str, str] = {}
     for item in parameters.removeprefix("?").replace("&", ";").split(";"):
         if not item:
@@ -691,15 +703,222 @@ def parse_relocalize_query(parameters: str) -> RelocalizeQuery:
         name, eq, value = item.partition("=")
         if name.startswith("_"):
             continue
-        if name not in RelocalizeQuery.model_fields:
-            raise ValidationFailed(f"invalid RelocalizeQuery: unknown parameter {name[:64]!r}",
+        if name not in model.model_fields:
+            raise ValidationFailed(f"invalid {what}: unknown parameter {name[:64]!r}",
                                    [(name[:64], "unknown parameter")])
         if not eq or not value.strip():
-            raise ValidationFailed(f"invalid RelocalizeQuery: {name} needs a value", [(name, "missing value")])
+            raise ValidationFailed(f"invalid {what}: {name} needs a value", [(name, "missing value")])
         if name in fields:
-            raise ValidationFailed(f"invalid RelocalizeQuery: {name} given twice", [(name, "repeated")])
+            raise ValidationFailed(f"invalid {what}: {name} given twice", [(name, "repeated")])
         fields[name] = value.strip()
     try:
-        return RelocalizeQuery.model_validate(fields)
+        return model.model_validate(fields)
     except ValidationError as exc:
-        raise ValidationFailed.from_pydantic(exc, "RelocalizeQuery") from None
+        raise ValidationFailed.from_pydantic(exc, what) from None
+
+
+def parse_relocalize_query(parameters: str) -> RelocalizeQuery:
+    """Parse "x=..;y=..;theta=..[;sigma_xy=..;sigma_theta=..]" ("" = the whole map); strict."""
+    return _parse_parameters(RelocalizeQuery, parameters)
+
+# --------------------------------------------------------------------------- line-laser turntable scanner
+
+MAX_IMAGE_SIDE = 4096
+MAX_STRIPE_ROWS = 8192
+MAX_GRID_SIDE = 4096
+MAX_PATH = 100_000
+
+
+def _bytes_array(v: Any, info: ValidationInfo, what: str) -> np.ndarray:
+    """uint8 array; a JSON list of integers 0..255 is accepted off the wire (logs, schema)."""
+    ctx = info.context
+    if isinstance(ctx, dict) and ctx.get("wire") and not isinstance(v, np.ndarray):
+        raise ValueError(f"{what} must be a binary array on the wire, not JSON")
+    if isinstance(v, np.ndarray):
+        a = v
+    else:
+        try:
+            a = np.asarray(v)
+        except Exception as exc:
+            raise ValueError(f"{what} is not an array: {exc}") from None
+        if a.dtype.kind in "iu" and a.size and (a.min() < 0 or a.max() > 255):
+            raise ValueError(f"{what} values must be 0..255")
+        if a.dtype.kind in "iu":
+            a = a.astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise ValueError(f"{what} must be uint8, got dtype {a.dtype}")
+    return a
+
+
+def _image(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _bytes_array(v, info, "image")
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3)):
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {a.shape}")
+    if not (1 <= a.shape[0] <= MAX_IMAGE_SIDE and 1 <= a.shape[1] <= MAX_IMAGE_SIDE):
+        raise ValueError(f"image sides must be 1..{MAX_IMAGE_SIDE}, got {a.shape[:2]}")
+    if not (a.flags.c_contiguous and _is_immutable(a)):
+        a = np.array(a, dtype=np.uint8, order="C", copy=True)
+        a.flags.writeable = False
+    return a
+
+
+def _float_vector(name: str, max_len: int, lo: float | None = None):
+    def check(v: Any, info: ValidationInfo) -> np.ndarray:
+        a = _coerce(v, np.dtype(np.float32), name, info)
+        if a.ndim != 1 or a.size > max_len:
+            raise ValueError(f"{name} must be 1-D with at most {max_len} values, got shape {a.shape}")
+        _require_finite(a, name)
+        if lo is not None and (a < lo).any():
+            raise ValueError(f"{name} must be >= {lo}")
+        return a
+    return check
+
+
+def _codes(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _bytes_array(v, info, "cells")
+    if a.ndim != 2:
+        raise ValueError(f"cells must be a 2-D uint8 array, got {a.dtype} {a.shape}")
+    if not (a.shape[0] <= MAX_GRID_SIDE and a.shape[1] <= MAX_GRID_SIDE):
+        raise ValueError(f"grid sides must be <= {MAX_GRID_SIDE}")
+    if not (a.flags.c_contiguous and _is_immutable(a)):
+        a = np.array(a, dtype=np.uint8, order="C", copy=True)
+        a.flags.writeable = False
+    return a
+
+
+def _points2(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), "points", info)
+    if a.size == 0:
+        a = a.reshape(0, 2)
+    if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] > MAX_PATH:
+        raise ValueError(f"points must have shape (K, 2), K <= {MAX_PATH}, got {a.shape}")
+    _require_finite(a, "points")
+    return a
+
+
+Image = _array_type(_image, _NUMS)
+Cells = _array_type(_codes, {"type": "array", "items": _NUMS})
+Points2 = _array_type(_points2, {"type": "array", "items": _NUMS})
+StripeRows = _array_type(_float_vector("stripe_rows", MAX_STRIPE_ROWS, 0.0), _NUMS)
+StripeColumns = _array_type(_float_vector("stripe_columns", MAX_STRIPE_ROWS), _NUMS)
+StripePeaks = _array_type(_float_vector("stripe_peaks", MAX_STRIPE_ROWS, 0.0), _NUMS)
+
+
+class LineLaserScanner(_Model):
+    """A camera and a line laser on a boom (Project 88), the seed's angle-linear camera model:
+    image rows run along the stripe, columns across it (see frontends/triangulation.py)."""
+
+    pu: int = Field(972, ge=2, le=MAX_IMAGE_SIDE, description="image columns (across the stripe)")
+    pv: int = Field(1296, ge=2, le=MAX_IMAGE_SIDE, description="image rows (along the stripe)")
+    qu: Finite = Field(math.radians(47.0), gt=0, lt=math.pi, description="field of view across, rad")
+    qv: Finite = Field(math.radians(62.2), gt=0, lt=math.pi, description="field of view along, rad")
+    boom: Finite = Field(0.175, gt=0, le=10.0, description="camera to laser, m")
+    laser_angle: Finite = Field(math.radians(65.0), gt=0, lt=math.pi, description="laser to baseline, rad")
+    mount_height: Finite = Field(0.13, ge=0, le=10.0, description="camera centre above the floor, m")
+    laser_colour: Literal["red", "green", "blue"] = "red"
+
+
+class TurntableFrame(_Model):
+    """One turntable step: the stripe the robot extracted itself, or the camera image.
+
+    A 360-deg scan is the frames sharing ``scan_id``; it is complete with the frame whose
+    ``step`` is ``steps - 1`` (or when a frame of the next scan arrives).
+    """
+
+    stamp: Finite = Field(gt=0, description=_STAMP)
+    seq: Count = Field(description="sender's frame counter, echoed in ScanAck.seq")
+    frame_id: FrameName = Field("turntable_camera", description="sensor frame name")
+    scan_id: Count = Field(description="which 360-deg scan this frame belongs to (increasing)")
+    step: Count = Field(description="this frame's index within its scan")
+    steps: int = Field(ge=1, le=100_000, description="frames in the scan")
+    turntable_angle: Finite = Field(ge=-4 * math.pi, le=4 * math.pi, description="rad; 0 = looking forward")
+    scanner: LineLaserScanner = Field(default_factory=LineLaserScanner)
+    stripe_rows: Optional[StripeRows] = Field(None, description="image rows of the stripe samples (float32)")
+    stripe_columns: Optional[StripeColumns] = Field(
+        None, description="sub-pixel stripe column per row; negative: no stripe in that row")
+    stripe_peaks: Optional[StripePeaks] = Field(None, description="laser response per row (0..255 scale)")
+    image: Optional[Image] = Field(None, description="uint8 (pv, pu[, 3]) camera image instead of stripes")
+
+    @model_validator(mode="after")
+    def _one_payload(self) -> "TurntableFrame":
+        stripes = (self.stripe_rows, self.stripe_columns, self.stripe_peaks)
+        given = [x is not None for x in stripes]
+        if self.image is not None:
+            if any(given):
+                raise ValueError("send either the image or the stripe, not both")
+            if self.image.shape[:2] != (self.scanner.pv, self.scanner.pu):
+                raise ValueError(f"image is {self.image.shape[:2]}, the scanner says ({self.scanner.pv}, "
+                                 f"{self.scanner.pu})")
+        elif not all(given):
+            raise ValueError("a frame needs the image, or stripe_rows, stripe_columns and stripe_peaks")
+        elif not (self.stripe_rows.size == self.stripe_columns.size == self.stripe_peaks.size):
+            raise ValueError("stripe_rows, stripe_columns and stripe_peaks must have the same length")
+        elif self.stripe_rows.size and (self.stripe_rows.max() >= self.scanner.pv
+                                        or self.stripe_columns.max() >= self.scanner.pu):
+            raise ValueError("stripe rows / columns outside the image")
+        if self.step >= self.steps:
+            raise ValueError(f"step {self.step} >= steps {self.steps}")
+        return self
+
+
+# Cell codes of TraversabilityMap.cells (one per cell, the most telling state wins).
+GRID_CODES: dict[str, int] = {
+    "unknown": 0, "reachable": 1, "safe": 2, "explore": 3, "shadow": 4, "obstacle": 5, "cliff": 6,
+    "scanned": 7,
+}
+
+
+class TraversabilityMap(_Model):
+    robot: RobotName
+    stamp: Finite = Field(ge=0, description="stamp of the newest scan in it")
+    frame_id: FrameName = "map"
+    origin_x: Finite = Field(description="m, world x of cell (0, 0)'s corner")
+    origin_y: Finite = Field(description="m, world y of cell (0, 0)'s corner")
+    resolution: Finite = Field(gt=0, le=10.0, description="m per cell")
+    cells: Cells = Field(description="uint8 (rows = y, columns = x) codes, see GRID_CODES")
+    scans: Count = Field(0, description="scans in the world cloud")
+    points: Count = Field(0, description="points in the world cloud")
+
+
+class PlanQuery(_Model):
+    x: Finite = Field(description="goal, m (map frame)")
+    y: Finite = Field(description="goal, m (map frame)")
+
+
+class Path2D(_Model):
+    robot: RobotName
+    stamp: Finite = Field(ge=0)
+    frame_id: FrameName = "map"
+    success: bool
+    reason: str = Field(max_length=_MAX_MESSAGE, description='"ok" or why there is no path')
+    start: Optional[Pose2D] = None
+    goal: Optional[Pose2D] = None
+    points: Points2 = Field(default_factory=lambda: np.zeros((0, 2)), description="(K, 2) waypoints, m")
+    length: Finite = Field(0.0, ge=0, description="m")
+
+
+class ExploreTarget(_Model):
+    """The next place to scan from: the reachable cell nearest the largest frontier's centroid."""
+
+    robot: RobotName
+    stamp: Finite = Field(ge=0)
+    done: bool = Field(description="no reachable frontier is left: exploration is complete")
+    target: Optional[Pose2D] = None
+    frontier_cells: Count = 0
+    frontier_centroid: Optional[Pose2D] = None
+    path: Optional[Path2D] = Field(None, description="from the robot's pose to the target")
+
+
+class MapQuery(_Model):
+    format: Literal["file", "grid", "png"] = Field(
+        "file", description="file: the 2D laser map file; grid: TraversabilityMap; png: the grid as PNG bytes")
+
+
+def parse_plan_query(parameters: str) -> PlanQuery:
+    """Parse "x=..;y=.." (the goal)."""
+    return _parse_parameters(PlanQuery, parameters)
+
+
+def parse_map_query(parameters: str) -> MapQuery:
+    """Parse "[format=file|grid|png]"."""
+    return _parse_parameters(MapQuery, parameters)

@@ -42,6 +42,13 @@ from .errors import DecodeError, EncodeError, MessageTooLarge, ProtoError, Valid
 from .models import (
     WIRE_CONTEXT,
     ErrorReply,
+    ExploreTarget,
+    LineLaserScanner,
+    MapQuery,
+    Path2D,
+    PlanQuery,
+    TraversabilityMap,
+    TurntableFrame,
     LaserScan2D,
     Odometry2D,
     Pose2D,
@@ -78,6 +85,13 @@ TYPE_IDS: dict[type, int] = {
     RelocalizeResult2D: 12,
     Pose3D: 13,
     SpinningSweep: 14,
+    LineLaserScanner: 15,
+    TurntableFrame: 16,
+    TraversabilityMap: 17,
+    PlanQuery: 18,
+    Path2D: 19,
+    ExploreTarget: 20,
+    MapQuery: 21,
 }
 _BY_ID: dict[int, type] = {v: k for k, v in TYPE_IDS.items()}
 
@@ -85,7 +99,7 @@ _PREFIX = struct.Struct("<2sBBI")
 _ALIGN = 8
 _TAG = "$nd"
 _DESC_KEYS = frozenset(("dtype", "shape", "offset", "nbytes"))
-_DTYPES = {"<f4": np.dtype("<f4"), "<f8": np.dtype("<f8")}
+_DTYPES = {"<f4": np.dtype("<f4"), "<f8": np.dtype("<f8"), "|u1": np.dtype("|u1")}  # u1: images, PNG bytes
 _MAX_NDIM = 4
 
 Expected = Union[type, tuple[type, ...], None]

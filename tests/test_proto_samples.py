@@ -6,7 +6,14 @@ import numpy as np
 
 from proto import (
     ErrorReply,
+    ExploreTarget,
     LaserScan2D,
+    LineLaserScanner,
+    MapQuery,
+    Path2D,
+    PlanQuery,
+    TraversabilityMap,
+    TurntableFrame,
     Odometry2D,
     Pose2D,
     Pose3D,
@@ -59,6 +66,21 @@ def sweep_kwargs(lines: int = 6, beams: int = 32, **over):
     return kw
 
 
+def frame_kwargs(image=False, **over):
+    """A small valid TurntableFrame: stripes by default, or an RGB / gray image."""
+    sc = LineLaserScanner(pu=64, pv=48)
+    kw = dict(stamp=100.0, seq=3, scan_id=1, step=2, steps=320, turntable_angle=0.02, scanner=sc)
+    if image:
+        shape = (48, 64, 3) if image is True else (48, 64)
+        kw["image"] = (np.arange(np.prod(shape)) % 251).astype(np.uint8).reshape(shape)
+    else:
+        rows = np.arange(0, 48, 8, dtype=np.float32)
+        kw.update(stripe_rows=rows, stripe_columns=np.linspace(10.5, 40.25, rows.size, dtype=np.float32),
+                  stripe_peaks=np.full(rows.size, 180.0, np.float32))
+    kw.update(over)
+    return kw
+
+
 def pose_estimate(**over):
     kw = dict(stamp=976052883.1, x=1.5, y=-2.0, theta=0.3, covariance=COV, source="fused")
     kw.update(over)
@@ -105,6 +127,21 @@ def samples() -> dict[str, object]:
         "relocalize_failed": RelocalizeResult2D(success=False, score=0.2, confidence=0.0,
                                                 reason="no hypothesis fits", seconds=1.2),
         "robot_status_restoring": RobotStatus(name="r1", restoring=True, last_scan_stamp=10.0),
+        "scanner": LineLaserScanner(),
+        "scanner_small": LineLaserScanner(pu=243, pv=324, laser_colour="green", mount_height=0.2),
+        "frame_stripes": TurntableFrame(**frame_kwargs()),
+        "frame_image": TurntableFrame(**frame_kwargs(image=True)),
+        "frame_gray": TurntableFrame(**frame_kwargs(image="gray")),
+        "grid": TraversabilityMap(robot="r1", stamp=12.0, origin_x=-2.0, origin_y=-1.5, resolution=0.05,
+                                  cells=np.arange(12, dtype=np.uint8).reshape(3, 4) % 8, scans=2, points=1000),
+        "plan_query": PlanQuery(x=1.5, y=-0.5),
+        "path": Path2D(robot="r1", stamp=3.0, success=True, reason="ok", start=Pose2D(), goal=Pose2D(x=1.0),
+                       points=[[0.0, 0.0], [0.5, 0.05], [1.0, 0.0]], length=1.01),
+        "path_none": Path2D(robot="r1", stamp=3.0, success=False, reason="goal is not reachable"),
+        "explore": ExploreTarget(robot="r1", stamp=3.0, done=False, target=Pose2D(x=1.0, y=2.0), frontier_cells=40,
+                                 frontier_centroid=Pose2D(x=1.5, y=2.5)),
+        "explore_done": ExploreTarget(robot="r1", stamp=3.0, done=True),
+        "map_query": MapQuery(format="png"),
     }
 
 
