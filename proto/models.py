@@ -910,8 +910,9 @@ class ExploreTarget(_Model):
 
 
 class MapQuery(_Model):
-    format: Literal["file", "grid", "png"] = Field(
-        "file", description="file: the 2D laser map file; grid: TraversabilityMap; png: the grid as PNG bytes")
+    format: Optional[Literal["file", "grid", "png"]] = Field(
+        None, description="file: the 2D laser map file; grid: TraversabilityMap; png: the grid as PNG bytes; "
+                          "none: the robot's own kind (file for 2D lasers, grid for the turntable scanner)")
 
 
 def parse_plan_query(parameters: str) -> PlanQuery:

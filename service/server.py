@@ -48,6 +48,9 @@ from proto.models import (
     ServiceStatus,
     SpinningSweep,
     Trajectory2D,
+    TurntableFrame,
+    parse_map_query,
+    parse_plan_query,
     parse_pose_query,
     parse_relocalize_query,
 )
@@ -78,7 +81,7 @@ DEFAULT_MAX_ROBOTS = 64
 # A MAX_BEAMS scan is ~33 KiB, a 60 x 1,081 spinning-laser sweep ~260 KiB; 4 MiB leaves a
 # denser 3D sensor room and still bounds what one message can cost.
 DEFAULT_MAX_INPUT_BYTES = 4 << 20
-_SCAN_TYPES = (LaserScan2D, SpinningSweep)
+_SCAN_TYPES = (LaserScan2D, SpinningSweep, TurntableFrame)
 
 
 class ServiceConfig(BaseModel):
@@ -382,11 +385,13 @@ class _Robot:
             self.latest = data
         self.pose_pub.put(data)
 
-    def _scan(self, msg: LaserScan2D | SpinningSweep, key: str) -> None:
+    def _scan(self, msg: LaserScan2D | SpinningSweep | TurntableFrame, key: str) -> None:
         t0 = time.perf_counter()
         try:
             if isinstance(msg, SpinningSweep):
                 out = self.backend.sweep(msg)
+            elif isinstance(msg, TurntableFrame):
+                out = self.backend.frame(msg)
             else:
                 m = msg.mount
                 odom = getattr(msg, "odom", None)
@@ -561,6 +566,8 @@ class ZenlocService:
             self._queryables.append(s.declare_queryable(keys.ROBOT_STATUS_ALL, self._on_robot_status_query))
             self._queryables.append(s.declare_queryable(keys.MAP_QUERY_ALL, self._on_map_query))
             self._queryables.append(s.declare_queryable(keys.RELOCALIZE_QUERY_ALL, self._on_relocalize_query))
+            self._queryables.append(s.declare_queryable(keys.EXPLORE_QUERY_ALL, self._on_explore_query))
+            self._queryables.append(s.declare_queryable(keys.PLAN_QUERY_ALL, self._on_plan_query))
             self._queryables.append(s.declare_queryable(keys.status(), self._on_status_query))
         except BaseException:
             self.stop()
@@ -829,10 +836,33 @@ class ZenlocService:
             self._answer_on_workers(query, targets, lambda robot: wire.encode(robot.trajectory()))
 
     def _on_map_query(self, query: zenoh.Query) -> None:
-        """zenloc/<robot>/map: the robot's map as a zenloc map file (SQLite bytes)."""
-        targets = self._worker_targets(query, keys.map)
+        """zenloc/<robot>/map[?format=file|grid|png]: a 2D robot's map file (SQLite bytes), a
+        turntable robot's traversability grid (TraversabilityMap, or PNG bytes)."""
+        targets, req = self._parsed_targets(query, keys.map, parse_map_query)
         if targets is not None:
-            self._answer_on_workers(query, targets, lambda robot: robot.backend.map_bytes())
+            self._answer_on_workers(query, targets, lambda robot: robot.backend.map_reply(req.format))
+
+    def _on_explore_query(self, query: zenoh.Query) -> None:
+        """zenloc/<robot>/explore: the next scan position (ExploreTarget, with the path to it)."""
+        targets = self._worker_targets(query, keys.explore)
+        if targets is not None:
+            self._answer_on_workers(query, targets, lambda robot: robot.backend.explore())
+
+    def _on_plan_query(self, query: zenoh.Query) -> None:
+        """zenloc/<robot>/plan?x=&y=: an A* path on the traversability grid (Path2D)."""
+        targets, req = self._parsed_targets(query, keys.plan, parse_plan_query)
+        if targets is not None:
+            self._answer_on_workers(query, targets, lambda robot: robot.backend.plan(req.x, req.y))
+
+    def _parsed_targets(self, query: zenoh.Query, key_of: Callable[[str], str], parse):
+        """(robots addressed, parsed parameters); (None, None) when answered with an error."""
+        try:
+            req = parse(str(query.parameters))
+            return self._targets(query, key_of)[0], req
+        except Exception as exc:
+            self._query_failed(query, exc)
+            query.drop()
+            return None, None
 
     def _worker_targets(self, query: zenoh.Query, key_of: Callable[[str], str]):
         """The robots a parameterless worker query addresses; None when it was answered with an error."""

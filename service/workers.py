@@ -63,19 +63,7 @@ class LocalBackend:
 
         from .sweep_pipeline import SweepPipeline
 
-        pipe = self.pipeline
-        if not isinstance(pipe, SweepPipeline):
-            if not isinstance(pipe, RobotPipeline) or pipe.scans_processed or len(pipe.graph):
-                raise BadInput(f"robot {pipe.name!r} already maps with 2D scans (or localizes on a 2D map); "
-                               "sweeps are refused")
-            if pipe.journal is not None:
-                raise BadInput("the durable store (--data-dir) does not keep spinning-laser robots yet; "
-                               "serve without --data-dir for them")
-            sweep_pipe = SweepPipeline(pipe.name)
-            sweep_pipe.odometry, sweep_pipe.fuser = pipe.odometry, pipe.fuser   # odometry so far carries over
-            sweep_pipe.fused, sweep_pipe._last_odom_stamp = pipe.fused, pipe._last_odom_stamp
-            sweep_pipe.odom_processed = pipe.odom_processed
-            self.pipeline = pipe = sweep_pipe
+        pipe = self._adopt(SweepPipeline, "sweeps")
         out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range),
                              viewpoint=tuple((msg.mount.matrix() @ msg.laser.matrix())[:3, 3]))
         return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
@@ -83,6 +71,95 @@ class LocalBackend:
                 "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
                 "degenerate_scans": pipe.flag_counts.get("degenerate", 0),
                 "sparse_scans": pipe.flag_counts.get("sparse", 0)}
+
+    def frame(self, msg):
+        """One turntable frame (proto.TurntableFrame); a robot's first makes its pipeline a
+        TurntablePipeline, as sweep() does."""
+        from .turntable_pipeline import TurntablePipeline
+
+        pipe = self._adopt(TurntablePipeline, "turntable frames")
+        out = pipe.add_frame(msg)
+        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
+                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
+                "loops_accepted": 0, "loops_rejected": 0}
+
+    def _adopt(self, cls, what: str):
+        """The robot's pipeline as ``cls``: made from the fresh 2D one on the robot's first such
+        message (its odometry so far carries over); refused once 2D scans were mapped."""
+        pipe = self.pipeline
+        if isinstance(pipe, cls):
+            return pipe
+        if not isinstance(pipe, RobotPipeline) or pipe.scans_processed or len(pipe.graph):
+            raise BadInput(f"robot {pipe.name!r} already maps with another sensor (or localizes on a 2D "
+                           f"map); {what} are refused")
+        if pipe.journal is not None:
+            raise BadInput(f"the durable store (--data-dir) keeps 2D laser robots only, for now; {what} are "
+                           "refused (serve without --data-dir for this robot)")
+        new = cls(pipe.name)
+        new.odometry, new.fuser, new.fused = pipe.odometry, pipe.fuser, pipe.fused
+        new._last_odom_stamp, new.odom_processed = pipe._last_odom_stamp, pipe.odom_processed
+        self.pipeline = new
+        return new
+
+    def _turntable(self):
+        pipe = self.pipeline
+        if not hasattr(pipe, "add_frame"):
+            raise BadInput(f"robot {pipe.name!r} has no turntable scanner: no traversability map, exploration "
+                           "or plans")
+        return pipe
+
+    def map_reply(self, fmt) -> bytes:
+        """zenloc/<robot>/map: the 2D map file, or the turntable robot's grid (message or PNG)."""
+        turntable = hasattr(self.pipeline, "add_frame")
+        if fmt is None:
+            fmt = "grid" if turntable else "file"
+        if fmt == "file":
+            if turntable:
+                raise BadInput(f"robot {self.pipeline.name!r} maps with a turntable scanner: ask for "
+                               "format=grid or format=png")
+            return self.map_bytes()
+        return self.grid(fmt)
+
+    def grid(self, fmt: str) -> bytes:
+        """The traversability map: a TraversabilityMap message, or PNG bytes."""
+        from proto import wire
+        from proto.models import TraversabilityMap
+
+        pipe = self._turntable()
+        g = pipe.grid()
+        if fmt == "png":
+            return g.to_png(None)
+        return wire.encode(TraversabilityMap(robot=pipe.name, stamp=pipe._grid_stamp, origin_x=float(g.origin[0]),
+                                             origin_y=float(g.origin[1]), resolution=float(g.resolution),
+                                             cells=g.as_codes(), scans=len(pipe.scans),
+                                             points=int(sum(len(s.points) for s in pipe.scans))))
+
+    def explore(self) -> bytes:
+        from proto import wire
+        from proto.models import ExploreTarget, Pose2D
+
+        pipe = self._turntable()
+        f, path = pipe.explore()
+        stamp = pipe._grid_stamp
+        if f is None:
+            return wire.encode(ExploreTarget(robot=pipe.name, stamp=stamp, done=True))
+        return wire.encode(ExploreTarget(
+            robot=pipe.name, stamp=stamp, done=False, target=Pose2D(x=float(f.target_xy[0]), y=float(f.target_xy[1])),
+            frontier_cells=int(f.size), frontier_centroid=Pose2D(x=float(f.centroid_xy[0]), y=float(f.centroid_xy[1])),
+            path=None if path is None else _path_message(pipe, path)))
+
+    def plan(self, x: float, y: float) -> bytes:
+        from graph.planning import PlanError
+        from proto import wire
+        from proto.models import Path2D, Pose2D
+
+        pipe = self._turntable()
+        try:
+            path = pipe.plan_to((x, y))
+        except PlanError as exc:
+            return wire.encode(Path2D(robot=pipe.name, stamp=pipe._grid_stamp, success=False, reason=str(exc)[:2000],
+                                      goal=Pose2D(x=x, y=y)))
+        return wire.encode(_path_message(pipe, path))
 
     def _report(self) -> dict:
         """Status extras: loop precision (refreshed when the loops change, or every 200 scans:
@@ -156,6 +233,16 @@ class LocalBackend:
         store = getattr(self.pipeline, "store", None)
         if store is not None:
             store.close()
+
+
+def _path_message(pipe, path):
+    from proto.models import Path2D, Pose2D
+
+    pts = np.asarray(path.points, float).reshape(-1, 2)
+    return Path2D(robot=pipe.name, stamp=pipe._grid_stamp, success=True, reason="ok",
+                  start=Pose2D(x=float(pts[0, 0]), y=float(pts[0, 1])) if len(pts) else None,
+                  goal=Pose2D(x=float(pts[-1, 0]), y=float(pts[-1, 1])) if len(pts) else None,
+                  points=pts, length=float(path.length))
 
 
 class WorkerFailed(ZenlocError):
@@ -327,6 +414,18 @@ class ProcessBackend:
 
     def sweep(self, *args):
         return self._call("sweep", *args)
+
+    def frame(self, *args):
+        return self._call("frame", *args)
+
+    def map_reply(self, *args):
+        return self._call("map_reply", *args)
+
+    def explore(self):
+        return self._call("explore")
+
+    def plan(self, *args):
+        return self._call("plan", *args)
 
     def trajectory(self):
         return self._call("trajectory")
