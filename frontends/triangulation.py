@@ -49,7 +49,7 @@ class StripeSettings(BaseModel):
     threshold: float = Field(30.0, ge=0, le=255,
                              description="least laser response (0-255 brightness units) of a row's peak; below: no point")
     row_step: int = Field(8, ge=1, description="use every n-th image row (the seed's squash factor)")
-    laser: Literal["red", "green", "blue"] = Field("red", description="laser colour: the channel searched")
+    laser_colour: Literal["red", "green", "blue"] = Field("red", description="the laser's colour: the channel searched")
     selectivity: float = Field(1.0, ge=0, le=2,
                                description="response = laser channel - selectivity * mean(other channels), clipped at 0: "
                                            "1 cancels white/grey light, 0 is the plain laser channel (seed)")
@@ -115,7 +115,7 @@ def _colour(sub: np.ndarray, cfg: StripeSettings) -> tuple[np.ndarray, float]:
     2 l - o1 - o2 (one cast, three in-place ops, no float image); clipping at 0 is
     left to the few gathered peak values since it cannot move a positive argmax.
     """
-    c = _CHANNEL[cfg.laser]
+    c = _CHANNEL[cfg.laser_colour]
     o1, o2 = (k for k in range(3) if k != c)
     s = cfg.selectivity
     if s == 0.0:

@@ -101,7 +101,7 @@ def test_subpixel_accuracy_on_a_gaussian_stripe(subpixel, tol):
     h, w = 400, 972
     true = 300 + 200 * rng.uniform(size=h)
     img = gaussian_stripe_image(h, w, true)
-    st = extract_stripe(img, StripeSettings(laser="green", row_step=1, subpixel=subpixel))
+    st = extract_stripe(img, StripeSettings(laser_colour="green", row_step=1, subpixel=subpixel))
     assert st.valid.all()
     assert np.abs(st.iu - true).max() < tol
 
@@ -120,7 +120,7 @@ def test_white_and_red_lamps_do_not_beat_a_green_laser():
     img[:, 100:130] = 255                # white lamp, saturated
     img[:, 200:230] = (255, 40, 40)      # red lamp
     img[:, 260:300, :] += np.uint8(60)   # ambient grey light
-    cfg = StripeSettings(laser="green", row_step=1)
+    cfg = StripeSettings(laser_colour="green", row_step=1)
     st = extract_stripe(img, cfg)
     assert np.abs(st.iu - true).max() < 0.1
     # the seed's plain-channel argmax is fooled by the white lamp
@@ -140,9 +140,9 @@ def test_gate_finds_an_overexposed_white_core_not_a_white_lamp():
     img += white[None, :, None]
     img[:, int(lamp) - 3:int(lamp) + 4] = 255.0                  # a white lamp, no halo
     img = np.clip(np.round(img), 0, 255).astype(np.uint8)
-    gated = extract_stripe(img, StripeSettings(laser="green", row_step=1, threshold=100, gate=6))
+    gated = extract_stripe(img, StripeSettings(laser_colour="green", row_step=1, threshold=100, gate=6))
     assert np.abs(gated.iu - core).max() < 0.3
-    halo_only = extract_stripe(img, StripeSettings(laser="green", row_step=1, threshold=20))
+    halo_only = extract_stripe(img, StripeSettings(laser_colour="green", row_step=1, threshold=20))
     assert np.abs(halo_only.iu - core).min() > 1.0                # colour alone lands in the halo
 
 
@@ -154,18 +154,18 @@ def test_threshold_and_nan_rows():
     g = amp[:, None] * np.exp(-0.5 * ((np.arange(w)[None, :] - true[:, None]) / 1.5) ** 2)
     img[..., 1] = np.round(10 + g).astype(np.uint8)
     img[30:] = 10                                                # no laser at all
-    st = extract_stripe(img, StripeSettings(laser="green", row_step=1, threshold=30))
+    st = extract_stripe(img, StripeSettings(laser_colour="green", row_step=1, threshold=30))
     assert st.valid[:20].all() and not st.valid[20:].any()
     np.testing.assert_allclose(st.peak[:20], 150, atol=1.0)
     assert (st.peak[30:] == 0).all()
-    cfg = ScannerConfig(pu=w, pv=h, row_step=1, laser="green", threshold=30)
+    cfg = ScannerConfig(pu=w, pv=h, row_step=1, laser_colour="green", threshold=30)
     assert triangulate(st.iu, st.rows, cfg).shape == (20, 3)
     assert np.isnan(triangulate(st.iu, st.rows, cfg, keep_nan=True)[20:]).all()
 
 
 def test_row_step_keeps_every_nth_row():
     img = gaussian_stripe_image(100, 200, np.full(100, 80.0))
-    st = extract_stripe(img, StripeSettings(laser="green", row_step=8))
+    st = extract_stripe(img, StripeSettings(laser_colour="green", row_step=8))
     np.testing.assert_array_equal(st.rows, np.arange(0, 100, 8))
 
 
@@ -211,7 +211,7 @@ def test_calibrated_undistort_matches_opencv():
 def test_calibrated_points_from_an_image():
     # No distortion; sheet x = 0.05 + 0.2 z meets the wall z = 1 in the image column of x = 0.25.
     sc = CalibratedScanner(K, np.zeros(5), [1.0, 0.0, -0.2, -0.05],
-                           StripeSettings(laser="red", row_step=4, threshold=30))
+                           StripeSettings(laser_colour="red", row_step=4, threshold=30))
     col = K[0, 0] * 0.25 + K[0, 2]
     img = gaussian_stripe_image(480, 640, np.full(480, col), channel=0)
     p = sc.points(img)
