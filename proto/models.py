@@ -861,10 +861,11 @@ class TurntableFrame(_Model):
         return self
 
 
-# Cell codes of TraversabilityMap.cells (one per cell, the most telling state wins).
+# Cell codes of TraversabilityMap.cells (graph/traversability.py's Cell; the later in this
+# order wins where several hold: a reachable cell is also safe and scanned).
 GRID_CODES: dict[str, int] = {
-    "unknown": 0, "reachable": 1, "safe": 2, "explore": 3, "shadow": 4, "obstacle": 5, "cliff": 6,
-    "scanned": 7,
+    "unknown": 0, "scanned": 1, "explore": 2, "skewed": 3, "shadow": 4, "cliff": 5, "obstacle": 6,
+    "safe": 7, "reachable": 8,
 }
 
 

@@ -144,8 +144,8 @@ class LocalBackend:
         if f is None:
             return wire.encode(ExploreTarget(robot=pipe.name, stamp=stamp, done=True))
         return wire.encode(ExploreTarget(
-            robot=pipe.name, stamp=stamp, done=False, target=Pose2D(x=float(f.target_xy[0]), y=float(f.target_xy[1])),
-            frontier_cells=int(f.size), frontier_centroid=Pose2D(x=float(f.centroid_xy[0]), y=float(f.centroid_xy[1])),
+            robot=pipe.name, stamp=stamp, done=False, target=Pose2D(x=float(f.target[0]), y=float(f.target[1])),
+            frontier_cells=len(f.cells), frontier_centroid=Pose2D(x=float(f.centroid[0]), y=float(f.centroid[1])),
             path=None if path is None else _path_message(pipe, path)))
 
     def plan(self, x: float, y: float) -> bytes:
@@ -238,7 +238,7 @@ class LocalBackend:
 def _path_message(pipe, path):
     from proto.models import Path2D, Pose2D
 
-    pts = np.asarray(path.points, float).reshape(-1, 2)
+    pts = np.asarray(path.xy, float).reshape(-1, 2)
     return Path2D(robot=pipe.name, stamp=pipe._grid_stamp, success=True, reason="ok",
                   start=Pose2D(x=float(pts[0, 0]), y=float(pts[0, 1])) if len(pts) else None,
                   goal=Pose2D(x=float(pts[-1, 0]), y=float(pts[-1, 1])) if len(pts) else None,
