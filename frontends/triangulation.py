@@ -143,16 +143,25 @@ def _response(image: np.ndarray, cfg: StripeSettings) -> tuple[np.ndarray, float
     if not cfg.gate:
         return d, scale
     near = _box(d, cfg.gate) >= cfg.gate_level * scale * (2 * cfg.gate + 1)
-    return np.where(near, sub[..., :3].sum(axis=-1, dtype=np.int32), 0), 3.0
+    bright = sub[..., 0].astype(np.int16)      # channel by channel: a reduction over axis -1 is slow
+    bright += sub[..., 1]
+    bright += sub[..., 2]
+    bright[~near] = 0
+    return bright, 3.0
 
 
 def _box(d: np.ndarray, w: int) -> np.ndarray:
     """Sum over columns j-w..j+w (truncated at the borders), from one cumulative sum per row."""
     acc = np.int32 if d.dtype.kind in "iub" else np.float64
-    cs = np.zeros((d.shape[0], d.shape[1] + 1), dtype=acc)
+    n = d.shape[1]
+    cs = np.zeros((d.shape[0], n + 1), dtype=acc)
     np.cumsum(d, axis=1, dtype=acc, out=cs[:, 1:])
-    j = np.arange(d.shape[1])
-    return cs[:, np.minimum(j + w + 1, d.shape[1])] - cs[:, np.maximum(j - w, 0)]
+    out = np.empty((d.shape[0], n), dtype=acc)
+    if n > 2 * w:
+        np.subtract(cs[:, 2 * w + 1:], cs[:, : n - 2 * w], out=out[:, w: n - w])   # interior: slices, no gather
+    edge = np.r_[0:min(w, n), max(n - w, 0):n]
+    out[:, edge] = cs[:, np.minimum(edge + w + 1, n)] - cs[:, np.maximum(edge - w, 0)]
+    return out
 
 
 def laser_response(image: np.ndarray, config: StripeSettings) -> np.ndarray:
