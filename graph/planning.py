@@ -24,7 +24,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra as _csgraph_dijkstra
 
-from .traversability import GridConfig, TraversabilityGrid
+from .traversability import GridConfig, TraversabilityGrid, shadows
 
 SQRT2 = math.sqrt(2.0)
 _RING8 = np.ones((3, 3), bool)
@@ -48,7 +48,9 @@ def frontier(grid: TraversabilityGrid, config: GridConfig | None = None) -> Fron
     if not grid.reachable.any() or not grid.explore.any():
         return None
     labels, k = ndimage.label(grid.explore, _RING8)
-    touch = np.unique(labels[ndimage.binary_dilation(grid.reachable, _RING8) & grid.explore])
+    # within a robot radius (the shadow ring) and a cell of where the robot can go
+    near = ndimage.binary_dilation(shadows(grid.reachable, config), _RING8)
+    touch = np.unique(labels[near & grid.explore])
     touch = touch[touch > 0]
     if not touch.size:
         return None

@@ -298,9 +298,10 @@ def discs(origin, shape, res: float, centres: np.ndarray, radius: float) -> np.n
     return out
 
 
-def cliffs(st: dict[str, np.ndarray], dead: np.ndarray, config: GridConfig) -> np.ndarray:
-    """Drops, undecided space next to a drop and, with ``edge_cliffs``, unknown space
-    where dense floor ends.
+def cliffs(st: dict[str, np.ndarray], dead: np.ndarray, config: GridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(cliff, edge): drops, undecided space next to a drop and, with ``edge_cliffs``,
+    unknown space where dense floor ends; ``edge`` is that last part alone (nothing is
+    known to drop there: where to look next, not where to drive).
 
     A scan's range limit leaves a fringe of sparse cells (density falls with range); a
     ledge does not: dense floor, at most one partial (sparse) cell, then nothing. So an
@@ -312,6 +313,7 @@ def cliffs(st: dict[str, np.ndarray], dead: np.ndarray, config: GridConfig) -> n
     drop = st["drop"] & ~dead
     undecided = ~st["occupied"] & ~dead
     cliff = drop | (undecided & ndimage.binary_dilation(drop, _RING8))
+    edge = np.zeros_like(cliff)
     if config.edge_cliffs:
         unknown = ~st["scanned"] & ~dead
         labels, k = ndimage.label(unknown, _RING8)
@@ -319,8 +321,9 @@ def cliffs(st: dict[str, np.ndarray], dead: np.ndarray, config: GridConfig) -> n
             sizes = np.bincount(labels.ravel(), minlength=k + 1) * config.resolution ** 2
             big = (sizes >= config.hole_area) & (np.arange(k + 1) > 0)
             floor = ndimage.binary_opening(st["occupied"] & ~st["obstacle"] & ~st["drop"], _RING8)
-            cliff |= big[labels] & ndimage.binary_dilation(floor, _RING24)
-    return cliff
+            edge = big[labels] & ndimage.binary_dilation(floor, _RING24) & ~cliff
+            cliff |= edge
+    return cliff, edge
 
 
 def shadows(hazard: np.ndarray, config: GridConfig) -> np.ndarray:
@@ -375,7 +378,7 @@ def analyse(points, robot_xy, config: GridConfig | None = None, bounds=None,
     before = discs(origin, shape, res, before, config.dead_zone_radius) & ~st["obstacle"] & ~st["drop"]
     dead = here | before
 
-    cliff = cliffs(st, dead, config)
+    cliff, edge = cliffs(st, dead, config)
     # The robot stands in its dead zone: what is seen there (its own body, noise) is no hazard.
     shadow = shadows((st["obstacle"] | cliff) & ~here, config)
     safe = (st["occupied"] & ~st["obstacle"] & ~st["skewed"] & ~st["drop"] & ~shadow) | dead
@@ -383,8 +386,13 @@ def analyse(points, robot_xy, config: GridConfig | None = None, bounds=None,
     rc = np.floor((robot_xy[::-1] - np.array(origin)[::-1]) / res).astype(int)
     robot_cell = (int(rc[0]), int(rc[1])) if (0 <= rc[0] < shape[0] and 0 <= rc[1] < shape[1]) else None
     reachable = component_of(safe, robot_cell, _RING4)
-    candidates = st["scanned"] & ~st["occupied"] & ~st["obstacle"] & ~cliff & ~dead
-    explore = touching(candidates, reachable, _RING8)
+    # Where to look next: sparse cells (the seed's explore voxels) and the unknown edge of
+    # the seen floor (a weak laser's floor ends abruptly at its range: no sparse fringe),
+    # but not unknown space just behind an obstacle (occlusion), nor anything by a drop.
+    # Clumps count if the robot can get within a radius of them (the shadow ring between).
+    behind = ndimage.binary_dilation(st["obstacle"], _RING8)
+    candidates = ((st["scanned"] & ~st["occupied"] & ~st["obstacle"] & ~cliff) | (edge & ~behind)) & ~dead
+    explore = touching(candidates, shadows(reachable, config), _RING8)
 
     return TraversabilityGrid(origin=origin, resolution=res, robot_cell=robot_cell, config=config,
                               **_layers(st), cliff=cliff,

@@ -118,7 +118,7 @@ def test_frontier_picks_the_largest_clump_touching_the_reachable_region():
     explore = np.zeros((h, w), bool)
     explore[20, 5:10] = True                  # 5 cells, touching
     explore[5:17, 20] = True                  # 12 cells, touching
-    explore[22:24, 22:24] = True              # 4 cells, two cells off the corner: not touching
+    explore[26:28, 26:28] = True              # 4 cells, 6 cells off the corner: beyond a robot radius + 1
     explore[30:40, 30:40] = True              # 100 cells, not touching
     f = frontier(grid_of(reach, explore))
     assert f.cells.shape == (12, 2) and (f.cells[:, 1] == 20).all()
@@ -130,6 +130,18 @@ def test_frontier_picks_the_largest_clump_touching_the_reachable_region():
     best = cells[np.argmin(np.linalg.norm(g.centre_of(cells) - f.centroid, axis=1))]
     assert f.target_cell == tuple(best) and reach[f.target_cell]
     assert np.allclose(f.target, g.centre_of(best))
+
+
+def test_frontier_counts_clumps_within_a_robot_radius():
+    # the shadow ring keeps the robot a radius (3 cells at 5 cm) from unknown space: a
+    # frontier beyond it is still reachable enough to look at from the ring's inside
+    reach = np.zeros((30, 30), bool)
+    reach[:10, :10] = True
+    explore = np.zeros((30, 30), bool)
+    explore[13:16, :5] = True                 # 3 rows of shadow between: counts
+    explore[20:23, :5] = True                 # 10 rows away: does not
+    f = frontier(grid_of(reach, explore))
+    assert f is not None and f.clumps == 1 and (f.cells[:, 0] < 16).all()
 
 
 def test_frontier_diagonal_contact_counts():
