@@ -1,0 +1,192 @@
+"""Z-locked registration of turntable scans (issue 6) and 6-DoF GICP on the Stanford bunny.
+
+    .venv/bin/python benchmarks/bench_registration.py [--markdown] [--pairs 30] [--rendered 20]
+
+Sections (one table each):
+  rooms     synthetic rooms of tests/test_registration_zlock.py (slab ray casting, 1 cm range
+            noise, speckle, cleaned): second scan 0.3-0.6 m and 10-30 deg away, odometry with
+            the seed's drift (0.5 %, 0.7 %) and a 5 cm / 3 deg slip. Methods: odometry alone,
+            register_zlock (se2 Gauss-Newton, default), register_zlock method="project"
+            (6-DoF open3d GICP runs projected to SE(2)), free 6-DoF GICP projected once.
+            NEES: mean over the accepted pairs (3 is consistent), for the default 'gicp'
+            covariance and the 'open3d' one (both with covariance_scale 2.5).
+  tilted    the same pairs with a table top tilted 10 deg in the second scan only; the
+            6-DoF column is the tilt (roll / pitch / z) free GICP put into its result.
+  rendered  tests/render_tri.py's flat_scene (two rooms, mirror, shiny mat, cables): points
+            from the renderer's truth (exact) and from triangulated stripes
+            (frontends/triangulation.py, 0.2 px sub-pixel jitter), every 8th row (the seed's
+            squash factor), 320 turntable steps, within 3 m, cleaned.
+  bunny     bun045 / bun090 onto bun000 / bun045 against bun.conf, from identity, from the
+            turntable angle of the file names (centroids matched), and from FPFH + RANSAC.
+Times are wall clock on a shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from report import print_table  # noqa: E402
+
+from frontends.cloud_clean import remove_outliers  # noqa: E402
+from frontends.registration3d import ZLockConfig, project_se2, register_gicp, register_zlock, se2_matrix  # noqa: E402
+from frontends.se2 import between, tangent_error  # noqa: E402
+from tests.test_registration_zlock import (BUNNY_PAIRS, errors, odometry_guess, pose_difference,  # noqa: E402
+                                           read_bunny, read_conf, room_pair, turntable_guess)
+
+DATA = ROOT.parent / "shared" / "data" / "registration"
+GICP6_DISTANCES = (0.5, 0.25, 0.1)
+
+
+def _stats(errs: list[tuple[float, float]], secs: list[float]) -> list[str]:
+    e = np.array(errs).reshape(-1, 2)
+    if not len(e):
+        return ["-", "-", "-"]
+    return [f"{np.median(e[:, 0]) * 1000:.2f} / {np.percentile(e[:, 0], 90) * 1000:.2f} mm",
+            f"{np.median(e[:, 1]):.3f} / {np.percentile(e[:, 1], 90):.3f} deg",
+            f"{np.median(secs):.2f} s" if secs else "-"]
+
+
+def _nees(r, truth) -> float:
+    e = tangent_error(r.delta, truth)
+    return float(e @ np.linalg.solve(r.covariance, e))
+
+
+def _zlock_rows(name: str, pairs, extra_6dof=None) -> list[list[str]]:
+    """One row per method over the pairs (source, target, truth, guess)."""
+    rows = []
+    odo = [errors(g, t) for _, _, t, g in pairs]
+    rows.append([name, "odometry", str(len(pairs)), *_stats(odo, []), "-", "-"])
+    for method in ("se2", "project"):
+        errs, secs, fall, nees, nees_o3d = [], [], 0, [], []
+        for s, tg, t, g in pairs:
+            r = register_zlock(s, tg, g, ZLockConfig(method=method))
+            errs.append(errors(r.delta, t))
+            secs.append(r.seconds)
+            fall += r.used_odometry
+            if not r.used_odometry:
+                nees.append(_nees(r, t))
+                if method == "se2":
+                    nees_o3d.append(_nees(register_zlock(s, tg, g, ZLockConfig(covariance="open3d")), t))
+        n = f"{np.mean(nees):.2f}" + (f" (open3d {np.mean(nees_o3d):.1f})" if nees_o3d else "")
+        rows.append([name, f"zlock {method}", str(len(pairs)), *_stats(errs, secs), str(fall), n])
+    errs, secs, tilt = [], [], []
+    for s, tg, t, g in pairs:
+        t0 = time.perf_counter()
+        T, _, _ = register_gicp(s, tg, se2_matrix(g), distances=GICP6_DISTANCES, voxel=0.05)
+        secs.append(time.perf_counter() - t0)
+        errs.append(errors(project_se2(T), t))
+        tilt.append((np.degrees(np.arccos(np.clip(T[2, 2], -1, 1))), abs(T[2, 3])))
+    tilt = np.array(tilt)
+    rows.append([name, "6-DoF GICP, projected", str(len(pairs)), *_stats(errs, secs), "-",
+                 f"tilt {np.median(tilt[:, 0]):.3f} / {tilt[:, 0].max():.3f} deg, "
+                 f"z {np.median(tilt[:, 1]) * 1000:.2f} mm"])
+    return rows
+
+
+def _rendered_pairs(n: int, seed: int = 0):
+    """(source, target, truth, guess) pairs in render_tri's flat, points from truth and from stripes."""
+    from frontends.triangulation import ScannerConfig, to_scanner_frame, triangulate
+    from tests.render_tri import flat_scene, scan
+
+    cfg = ScannerConfig()
+    rng = np.random.default_rng(seed)
+    truth_pairs, tri_pairs = [], []
+    while len(truth_pairs) < n:
+        scene = flat_scene(len(truth_pairs))
+        a = np.array([*rng.uniform([0.4, 0.4], [7.7, 2.6]), rng.uniform(-np.pi, np.pi)])
+        h = rng.uniform(-np.pi, np.pi)
+        b = a + [*(rng.uniform(0.3, 0.6) * np.array([np.cos(h), np.sin(h)])),
+                 np.radians(rng.uniform(10, 30)) * rng.choice([-1, 1])]
+        path = a[:2] + np.linspace(0, 1, 9)[:, None] * (b[:2] - a[:2])     # driven, not through a wall
+        if not scene.free(path).all():
+            continue
+        clouds = []
+        for k, pose in enumerate((b, a)):
+            exact, tri = [], []
+            for theta, st, tr in scan(scene, pose, steps=320, images=False, jitter=0.2,
+                                      seed=10 * len(truth_pairs) + k):
+                rows = np.arange(0, len(st.iv), 8)
+                p = tr.scanner[rows]
+                exact.append(p[np.isfinite(p).all(1)])
+                iu = st.iu[rows]
+                ok = np.isfinite(iu)
+                tri.append(to_scanner_frame(triangulate(iu[ok], st.iv[rows][ok], cfg), theta, cfg))
+            clouds.append([remove_outliers(c[np.hypot(c[:, 0], c[:, 1]) < 3.0])[0]
+                           for c in (np.vstack(exact), np.vstack(tri))])
+        truth = between(a, b)
+        guess = odometry_guess(truth, rng)
+        truth_pairs.append((clouds[0][0], clouds[1][0], truth, guess))
+        tri_pairs.append((clouds[0][1], clouds[1][1], truth, guess))
+    return truth_pairs, tri_pairs
+
+
+def _fpfh_ransac(source: np.ndarray, target: np.ndarray, voxel: float = 0.004) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    feats = []
+    for p in (source, target):
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)).voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        feats.append((pc, reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel,
+                                                                                              max_nn=100))))
+    (ps, fs), (pt, ft) = feats
+    r = reg.registration_ransac_based_on_feature_matching(
+        ps, pt, fs, ft, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    return np.asarray(r.transformation)
+
+
+def _bunny_rows() -> list[list[str]]:
+    import open3d as o3d
+
+    o3d.utility.random.seed(1)
+    conf = read_conf(DATA / "bun.conf")
+    clouds = {name: read_bunny(DATA / name) for name in conf}
+    rows = []
+    for src, tgt, deg in BUNNY_PAIRS:
+        truth = np.linalg.inv(conf[tgt]) @ conf[src]
+        for start in ("identity", "turntable angle", "FPFH + RANSAC"):
+            t0 = time.perf_counter()
+            guess = (np.eye(4) if start == "identity" else turntable_guess(clouds[src], clouds[tgt], deg)
+                     if start == "turntable angle" else _fpfh_ransac(clouds[src], clouds[tgt]))
+            T, fit, _ = register_gicp(clouds[src], clouds[tgt], guess)
+            secs = time.perf_counter() - t0
+            (gt, gr), (dt, dr) = pose_difference(truth, guess), pose_difference(truth, T)
+            rows.append([f"{src[:6]} -> {tgt[:6]}", start, f"{gt * 1000:.1f} mm, {gr:.1f} deg",
+                         f"{dt * 1000:.2f} mm, {dr:.3f} deg", f"{fit:.2f}", f"{secs:.2f} s"])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--pairs", type=int, default=30, help="synthetic room pairs (and tilted-table pairs)")
+    ap.add_argument("--rendered", type=int, default=20, help="rendered flat pairs (0: skip)")
+    args = ap.parse_args()
+    head = ["scans", "method", "pairs", "position median / p90", "heading median / p90", "time (median)",
+            "fallbacks", "NEES mean"]
+    seeds = range(200, 200 + args.pairs)
+    rows = _zlock_rows("synthetic rooms", [room_pair(s) for s in seeds])
+    rows += _zlock_rows("tilted table (2nd scan)", [room_pair(s, tilted_table_source=10.0) for s in seeds])
+    if args.rendered:
+        exact, tri = _rendered_pairs(args.rendered)
+        rows += _zlock_rows("rendered flat, truth points", exact)
+        rows += _zlock_rows("rendered flat, triangulated", tri)
+    print_table(head, rows, args.markdown)
+    print()
+    print_table(["pair", "start", "start error", "GICP vs bun.conf", "fitness", "time"], _bunny_rows(), args.markdown)
+
+
+if __name__ == "__main__":
+    main()
