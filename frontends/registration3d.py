@@ -348,7 +348,7 @@ def _fit_quality(src: _Prepared, tgt: _Prepared, tree, pose, distance: float) ->
 
 
 def _gate(cfg: ZLockConfig, converged: bool, fitness: float, rmse: float, pairs: int, cov: np.ndarray,
-          pose: np.ndarray, guess: np.ndarray) -> str:
+          pose: np.ndarray, guess: np.ndarray, odometry_cov: np.ndarray) -> str:
     if pairs < cfg.min_pairs:
         return f"{pairs} non-horizontal correspondences < {cfg.min_pairs} (featureless)"
     if not converged:
@@ -365,7 +365,7 @@ def _gate(cfg: ZLockConfig, converged: bool, fitness: float, rmse: float, pairs:
         return f"degenerate (sigma {sxy * 100:.1f} cm, {np.degrees(sth):.2f} deg)"
     if cfg.max_odometry_nees is not None:
         e = between(guess, pose)            # the correction, in the guess's tangent (first order)
-        nees = float(e @ np.linalg.solve(odometry_covariance_se2(guess, cfg.odometry), e))
+        nees = float(e @ np.linalg.solve(odometry_cov, e))
         if nees > cfg.max_odometry_nees:
             return f"{nees:.0f} odometry NEES from the guess > {cfg.max_odometry_nees:.0f}"
     return ""
@@ -399,13 +399,20 @@ def _register_one_way(source, target, guess, cfg: ZLockConfig):
     return pose, cov * cfg.covariance_scale, converged, fitness, rmse, ne.pairs, its
 
 
-def register_zlock(source: np.ndarray, target: np.ndarray, guess_se2, config: ZLockConfig | None = None) -> ZLockResult:
+def register_zlock(source: np.ndarray, target: np.ndarray, guess_se2, config: ZLockConfig | None = None, *,
+                   odometry_delta=None) -> ZLockResult:
     """Pose (x, y, theta) of the source scan in the target scan's frame, both (N, 3) with z up
     and the floor at z = 0, from the odometry guess; odometry (with its covariance) instead
-    when the registration fails its gates."""
+    when the registration fails its gates.
+
+    odometry_delta: the move odometry measured since the target was scanned, for the
+    odometry covariance (fallback and gate). Default: the guess itself, which is that move
+    when the target is the previous scan; pass it when the target is a map (the guess is
+    then a map pose, not a move)."""
     cfg = config or ZLockConfig()
     t0 = time.perf_counter()
     guess = np.asarray(guess_se2, float)
+    odo_cov = odometry_covariance_se2(guess if odometry_delta is None else odometry_delta, cfg.odometry)
     swapped = cfg.smaller_to_larger and len(source) > len(target)
     if swapped:
         pose, cov, conv, fit, rmse, pairs, its = _register_one_way(target, source, inverse(guess), cfg)
@@ -413,9 +420,9 @@ def register_zlock(source: np.ndarray, target: np.ndarray, guess_se2, config: ZL
         pose, cov = inverse(pose), A @ cov @ A.T
     else:
         pose, cov, conv, fit, rmse, pairs, its = _register_one_way(source, target, guess, cfg)
-    reason = _gate(cfg, conv, fit, rmse, pairs, cov, pose, guess)
+    reason = _gate(cfg, conv, fit, rmse, pairs, cov, pose, guess, odo_cov)
     if reason:
-        delta, cov_out = guess, odometry_covariance_se2(guess, cfg.odometry)
+        delta, cov_out = guess, odo_cov
     else:
         delta, cov_out = pose, 0.5 * (cov + cov.T)
     return ZLockResult(np.array(delta, float), cov_out, bool(reason), reason, np.array(pose, float), conv, fit,

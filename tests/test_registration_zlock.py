@@ -242,6 +242,10 @@ def test_gate_falls_back_to_odometry_on_a_featureless_floor():
     assert np.allclose(r.covariance, odometry_covariance_se2(guess, ZLockConfig().odometry))
     f = r.factor(3, 4)
     assert (f.from_key, f.to_key, f.kind, f.source) == (3, 4, "odometry", "odometry")
+    # against a map the guess is a map pose: the covariance comes from the move odometry measured
+    far = compose([10.0, -4.0, 2.0], guess)
+    m = register_zlock(scan(floor, b, seed=1), scan(floor, a, seed=2), far, odometry_delta=guess)
+    assert m.used_odometry and np.array_equal(m.delta, far) and np.allclose(m.covariance, r.covariance)
 
 
 @pytest.mark.parametrize("garbage", ["another room", "failed capture"])
