@@ -54,6 +54,9 @@ def frontier(grid: TraversabilityGrid, config: GridConfig | None = None) -> Fron
     touch = touch[touch > 0]
     if not touch.size:
         return None
+    labels, k = _cut_long_clumps(labels, touch, grid, config)
+    touch = np.unique(labels[near & grid.explore])
+    touch = touch[touch > 0]
     sizes = np.bincount(labels.ravel(), minlength=k + 1)
     best = int(touch[np.argmax(sizes[touch])])          # ties: the lowest label
     area = float(sizes[best]) * grid.resolution ** 2
@@ -66,6 +69,36 @@ def frontier(grid: TraversabilityGrid, config: GridConfig | None = None) -> Fron
     t = reach[int(np.argmin(d2))]
     return Frontier(cells=cells, area=area, centroid=centroid, target_cell=(int(t[0]), int(t[1])),
                     target=grid.centre_of(t), clumps=int(touch.size))
+
+
+def _cut_long_clumps(labels: np.ndarray, clumps: np.ndarray, grid: TraversabilityGrid, config: GridConfig):
+    """Clumps longer than ``frontier_piece`` cut into pieces about that long (k-means on
+    their cells, deterministic): the seed's "largest clump, its centroid" then points at a
+    stretch of unknown, not at the middle of a ring of it."""
+    out = labels.copy()
+    k = int(labels.max())
+    piece = config.frontier_piece / grid.resolution
+    for c in clumps:
+        cells = np.argwhere(labels == c).astype(float)
+        extent = float(np.ptp(cells, axis=0).max()) if len(cells) else 0.0
+        n = int(min(len(cells), np.ceil(len(cells) / max(piece, 1.0)))) if extent > piece else 1
+        if n <= 1:
+            continue
+        # farthest-point seeds, then a few Lloyd steps (vectorized over cells and centres)
+        centres = [cells[0]]
+        for _ in range(n - 1):
+            d = np.min(((cells[:, None] - np.array(centres)[None]) ** 2).sum(-1), axis=1)
+            centres.append(cells[int(np.argmax(d))])
+        centres = np.array(centres)
+        for _ in range(8):
+            assign = np.argmin(((cells[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+            centres = np.array([cells[assign == j].mean(0) if (assign == j).any() else centres[j]
+                                for j in range(n)])
+        rc = cells.astype(int)
+        new = np.where(assign == 0, c, k + assign)
+        out[rc[:, 0], rc[:, 1]] = new
+        k += n - 1
+    return out, k
 
 
 # --------------------------------------------------------------------------- search

@@ -72,11 +72,15 @@ class GridConfig(BaseModel):
     skew_fraction: float = Field(0.2, gt=0, lt=0.5, description="centroid offset along an axis, fraction of a cell")
     skew_z: float = Field(4.0, ge=0, description="...and this many standard errors of a full cell's centroid")
     robot_radius: float = Field(0.15, ge=0, description="shadow around hazards (m)")
+    safety_margin: float = Field(0.03, ge=0, description="m added to the robot radius in the shadow: the map's "
+                                 "own error (registration, a cell's width) must not bring the robot into contact")
     dead_zone_radius: float = Field(0.2, ge=0, description="safe disc under the robot (m); cover the scanner's blind radius")
     edge_cliffs: bool = Field(True, description="unknown space within two cells of dense floor is a cliff edge")
     hole_area: float = Field(0.02, ge=0, description="unknown pockets smaller than this (m^2) are scan gaps, not edges")
     bounds_margin: float = Field(0.25, ge=0, description="margin around the points when no bounds are given (m)")
     min_frontier_area: float = Field(0.01, ge=0, description="smaller explore clumps are not worth a trip (m^2)")
+    frontier_piece: float = Field(1.0, gt=0, description="m: longer clumps are cut into pieces about this long "
+                                  "(a ring of unknown around the seen floor has its centroid at the robot)")
 
 
 class Cell(IntEnum):
@@ -330,7 +334,7 @@ def shadows(hazard: np.ndarray, config: GridConfig) -> np.ndarray:
     """Cells where the robot's disc, centred on the cell, touches a hazard cell (the
     whole square, wherever in it the hazard is): a dilation by the offsets whose square
     comes within robot_radius of the centre. Hazard cells are shadow themselves."""
-    res, radius = config.resolution, config.robot_radius
+    res, radius = config.resolution, config.robot_radius + config.safety_margin
     k = int(np.ceil(radius / res + 0.5))
     d = np.maximum(np.abs(np.arange(-k, k + 1)) - 0.5, 0.0) * res
     footprint = np.hypot(d[:, None], d[None, :]) <= radius + 1e-9

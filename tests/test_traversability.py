@@ -113,7 +113,9 @@ def test_a_box_is_an_obstacle_with_a_robot_radius_shadow():
     assert g.obstacle[inside].all()
     assert not g.obstacle[d > g.resolution].any()
     assert g.shadow[d < ROBOT_RADIUS].all() and not g.safe[d < ROBOT_RADIUS].any()
-    free = (d > ROBOT_RADIUS + 1.5 * g.resolution) & cells_where(g, lambda x, y: np.maximum(abs(x), abs(y)) < 1.3)
+    margin = ROBOT_RADIUS + g.config.safety_margin      # the shadow: the robot's radius plus the margin
+    assert g.shadow[d < margin].all()
+    free = (d > margin + 1.5 * g.resolution) & cells_where(g, lambda x, y: np.maximum(abs(x), abs(y)) < 1.3)
     assert g.safe[free].all() and g.reachable[free].all()
     assert (g.as_codes()[inside] == Cell.OBSTACLE).all()
 
@@ -320,7 +322,8 @@ def test_exploration_of_a_room_finishes():
     robot, world, stood = np.array([0.6, 0.5]), np.zeros((0, 3)), []
     for k in range(30):
         world = np.vstack([world, turntable_room(20_000, tuple(robot), room, boxes, r_max=1.8, seed=k)])
-        g = analyse(world, robot, bounds=(0, 0) + room, known_safe=np.reshape(stood, (-1, 2)))
+        g = analyse(world, robot, GridConfig(safety_margin=0.0), bounds=(0, 0) + room,
+                    known_safe=np.reshape(stood, (-1, 2)))
         f = frontier(g)
         if f is None:
             break
