@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 __all__ = [
     "StripeSettings", "ScannerConfig", "Stripe", "laser_response", "extract_stripe",
     "triangulate", "project", "to_scanner_frame", "to_world", "stripe_image", "frame_points",
-    "CalibratedScanner", "OPENCV_TO_CAMERA", "snap_floor", "laser_twist",
+    "CalibratedScanner", "OPENCV_TO_CAMERA", "laser_twist",
 ]
 
 _CHANNEL = {"red": 0, "green": 1, "blue": 2}
@@ -329,18 +329,6 @@ def frame_points(image_or_stripe: Union[np.ndarray, Stripe], theta: float, confi
             raise ValueError(f"image is {shape}, the config expects (pv, pu) = {(config.pv, config.pu)} (portrait)")
         pts = stripe_image(image_or_stripe, config)
     return to_scanner_frame(pts, theta, config)
-
-
-def snap_floor(points_S: np.ndarray, band: tuple[float, float] = (-0.01, 0.01)) -> np.ndarray:
-    """The seed's floor snap (5.2.5): z within `band` set to the band's middle.
-
-    Removes floor noise for traversability, and with it obstacles lower than the
-    band (wires, coins); a levelled floor (fitted plane) is the better fix.
-    """
-    p = np.array(points_S, dtype=np.float64, copy=True)
-    on = (p[:, 2] >= band[0]) & (p[:, 2] <= band[1])
-    p[on, 2] = 0.5 * (band[0] + band[1])
-    return p
 
 
 def laser_twist(stripe: Stripe) -> float:

@@ -24,7 +24,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra as _csgraph_dijkstra
 
-from .traversability import GridConfig, TraversabilityGrid, shadows
+from .traversability import GridConfig, TraversabilityGrid, discs, shadows
 
 SQRT2 = math.sqrt(2.0)
 _RING8 = np.ones((3, 3), bool)
@@ -41,21 +41,31 @@ class Frontier:
     clumps: int              # clumps touching the reachable region (any size)
 
 
-def frontier(grid: TraversabilityGrid, config: GridConfig | None = None) -> Frontier | None:
+def frontier(grid: TraversabilityGrid, config: GridConfig | None = None, visited=None) -> Frontier | None:
     """The next place to scan from, or None: exploration is finished (no explore clump of
-    at least ``min_frontier_area`` touches a reachable cell)."""
+    at least ``min_frontier_area`` touches a reachable cell).
+
+    visited: (M, 2) world xy the robot has scanned from. Explore cells within
+    ``seen_radius`` of one are left out: still unknown after a scan from that close, they
+    cannot be seen from where the robot can go (the floor beyond a drop, behind a bin).
+    """
     config = config or grid.config
-    if not grid.reachable.any() or not grid.explore.any():
+    explore = grid.explore
+    if visited is not None and len(visited):
+        near_scan = discs(grid.origin, grid.shape, grid.resolution, np.asarray(visited, float).reshape(-1, 2),
+                          config.seen_radius)
+        explore = explore & ~near_scan
+    if not grid.reachable.any() or not explore.any():
         return None
-    labels, k = ndimage.label(grid.explore, _RING8)
+    labels, k = ndimage.label(explore, _RING8)
     # within a robot radius (the shadow ring) and a cell of where the robot can go
     near = ndimage.binary_dilation(shadows(grid.reachable, config), _RING8)
-    touch = np.unique(labels[near & grid.explore])
+    touch = np.unique(labels[near & explore])
     touch = touch[touch > 0]
     if not touch.size:
         return None
     labels, k = _cut_long_clumps(labels, touch, grid, config)
-    touch = np.unique(labels[near & grid.explore])
+    touch = np.unique(labels[near & explore])
     touch = touch[touch > 0]
     sizes = np.bincount(labels.ravel(), minlength=k + 1)
     best = int(touch[np.argmax(sizes[touch])])          # ties: the lowest label

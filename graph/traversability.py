@@ -79,6 +79,8 @@ class GridConfig(BaseModel):
     hole_area: float = Field(0.02, ge=0, description="unknown pockets smaller than this (m^2) are scan gaps, not edges")
     bounds_margin: float = Field(0.25, ge=0, description="margin around the points when no bounds are given (m)")
     min_frontier_area: float = Field(0.01, ge=0, description="smaller explore clumps are not worth a trip (m^2)")
+    seen_radius: float = Field(0.6, ge=0, description="m: unknown this close to a scan position stays unknown "
+                               "(a drop, an occluded corner): not a frontier")
     frontier_piece: float = Field(1.0, gt=0, description="m: longer clumps are cut into pieces about this long "
                                   "(a ring of unknown around the seen floor has its centroid at the robot)")
 

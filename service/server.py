@@ -399,6 +399,12 @@ class _Robot:
                                         msg.range_max, (m.x, m.y, m.theta),
                                         None if odom is None else (odom.x, odom.y, odom.theta))
             pose = _estimate(msg.stamp, out["pose"], out["covariance"], "graph")
+            fused = out.get("fused")
+            if fused is not None:
+                data = wire.encode(_estimate(fused[0], fused[1], fused[2], "fused"))
+                with self.snap_lock:
+                    self.latest = data
+                self.pose_pub.put(data)
         except Exception as exc:
             self._failed("scan", key, exc, seq=msg.seq)
             self.service._ack(self.name, msg, accepted=False, processing_ms=(time.perf_counter() - t0) * 1e3)

@@ -12,6 +12,7 @@ turntable turns, but nothing here needs it to).
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 
@@ -30,6 +31,8 @@ from graph.traversability import GridConfig, TraversabilityGrid, analyse
 
 from .errors import BadInput, NotReady
 from .pipeline import OdometryFusion, ScanOutcome
+
+log = logging.getLogger("zenloc.turntable")
 
 
 class TurntablePipelineConfig(BaseModel):
@@ -153,13 +156,15 @@ class TurntablePipeline(OdometryFusion):
             prev_pose = self.graph.pose(prev.key)
             guess = compose(prev_pose, between(self._scan_odom[prev.key], cur.odom0))   # by odometry
             world = self.world_points()
-            reg = register_zlock(pts, world, guess, self.config.registration)
+            reg = register_zlock(pts, world, guess, self.config.registration,
+                                 odometry_delta=between(self._scan_odom[prev.key], cur.odom0))
             if reg.used_odometry:
                 self.odometry_fallbacks += 1
+                log.warning("robot %s: scan %d not registered (%s); placed by odometry", self.name, key, reg.reason)
             found = np.asarray(reg.delta, float)
             delta = between(prev_pose, found)
             factor = RelativePoseFactor(prev.key, key, delta, np.asarray(reg.covariance, float),
-                                        "odometry" if reg.used_odometry else "scan", source="gicp_zlock")
+                                        "odometry" if reg.used_odometry else "scan", source="zlock_gicp")
             self.graph.add_keyframe(key, cur.stamp0, found, [factor])
         self._scan_odom[key] = cur.odom0
         self.scans.append(ScanRecord(key, cur.stamp0, pts, reg))
@@ -203,7 +208,7 @@ class TurntablePipeline(OdometryFusion):
     def explore(self):
         """(frontier or None, path to its target or None)."""
         g = self.grid()
-        f = frontier(g, self.config.grid)
+        f = frontier(g, self.config.grid, visited=self.graph.poses(fresh=False)[:, :2])
         if f is None:
             return None, None
         try:

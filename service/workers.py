@@ -54,7 +54,7 @@ class LocalBackend:
         return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
                 "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
                 "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
-                **self._report()}
+                "fused": self._fused(), **self._report()}
 
     def sweep(self, msg):
         """One spinning-laser sweep (proto.SpinningSweep). A robot's first sweep makes its
@@ -70,7 +70,7 @@ class LocalBackend:
                 "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
                 "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
                 "degenerate_scans": pipe.flag_counts.get("degenerate", 0),
-                "sparse_scans": pipe.flag_counts.get("sparse", 0)}
+                "sparse_scans": pipe.flag_counts.get("sparse", 0), "fused": self._fused()}
 
     def frame(self, msg):
         """One turntable frame (proto.TurntableFrame); a robot's first makes its pipeline a
@@ -81,7 +81,17 @@ class LocalBackend:
         out = pipe.add_frame(msg)
         return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
                 "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": 0, "loops_rejected": 0}
+                "loops_accepted": 0, "loops_rejected": 0, "fused": self._fused()}
+
+    def _fused(self):
+        """(stamp, pose, covariance) the published pose is now, after the scan's correction;
+        None before the filter has a map pose. Without it a robot that stands still while
+        it scans (no odometry after the scan) would be answered the pose from before it."""
+        pipe = self.pipeline
+        if not pipe.fuser.initialized or not np.isfinite(pipe._last_odom_stamp):
+            return None
+        return (float(pipe._last_odom_stamp), np.asarray(pipe.fuser.pose, float),
+                np.asarray(pipe.published_covariance(), float))
 
     def _adopt(self, cls, what: str):
         """The robot's pipeline as ``cls``: made from the fresh 2D one on the robot's first such

@@ -38,7 +38,10 @@ def test_pose_published_for_every_odometry(harness):
 
     h.send("r1", scan(3))
     h.send("r1", odom(4))
-    p = poses.wait_count(4)[3]
+    after_scan, p = poses.wait_count(5)[3:5]
+    # the scan's correction is published at once (at the filter's time: the last odometry),
+    # so a robot that stands still after a scan is not left with the pose from before it
+    assert after_scan.source == "fused" and after_scan.stamp == odom(2).stamp
     assert p.source == "fused" and p.frame_id == "map" and p.stamp == odom(4).stamp
     assert np.all(np.isfinite(p.covariance))
 

@@ -5,7 +5,7 @@ import pytest
 
 from frontends.scanner_design import boom_design, falloff, falloff_png, mount_height, scan_range
 from frontends.triangulation import (CalibratedScanner, OPENCV_TO_CAMERA, ScannerConfig, StripeSettings, Stripe,
-                                     extract_stripe, frame_points, laser_twist, project, snap_floor, stripe_image,
+                                     extract_stripe, frame_points, laser_twist, project, stripe_image,
                                      to_scanner_frame, to_world, triangulate)
 
 CFG = ScannerConfig()
@@ -169,11 +169,9 @@ def test_row_step_keeps_every_nth_row():
     np.testing.assert_array_equal(st.rows, np.arange(0, 100, 8))
 
 
-def test_twist_and_floor_snap():
+def test_twist():
     rows = np.arange(0, 1296, 8)
     assert laser_twist(Stripe(rows, 400 + 0.01 * rows, np.full(rows.size, 99.0))) == pytest.approx(0.01)
-    p = snap_floor(np.array([[1, 0, 0.004], [1, 0, 0.05], [1, 0, -0.008]]), band=(-0.01, 0.01))
-    np.testing.assert_allclose(p[:, 2], [0.0, 0.05, 0.0])
 
 
 # ---------------------------------------------------------------- calibrated form
