@@ -74,7 +74,7 @@ def frontier(grid: TraversabilityGrid, config: GridConfig | None = None, visited
         return None
     cells = np.argwhere(labels == best)
     centroid = grid.centre_of(cells.mean(0))
-    reach = np.argwhere(grid.reachable)
+    reach = np.argwhere(grid.reachable & grid.safe)       # a target the robot can stand on
     d2 = ((grid.centre_of(reach) - centroid) ** 2).sum(1)
     t = reach[int(np.argmin(d2))]
     return Frontier(cells=cells, area=area, centroid=centroid, target_cell=(int(t[0]), int(t[1])),
@@ -278,12 +278,13 @@ class Route:
 
 
 def plan(grid: TraversabilityGrid, goal_xy, robot_xy) -> Route:
-    """A* from the robot to goal over reachable cells only (never shadow, unknown, cliff).
+    """A* from the robot to goal over reachable cells only (never unknown or cliff, and no
+    shadow but the robot's way out of the spot it stands in; see analyse).
 
     Raises PlanError when the goal is outside the grid or not reachable, or the robot
     is outside it or not on a reachable cell (e.g. a grid analysed from elsewhere).
     """
-    passable = grid.reachable & grid.safe
+    passable = grid.reachable      # safe cells, and the robot's way out of a spot it stands in
     start, goal = grid.cell_of(robot_xy), grid.cell_of(goal_xy)
     if not grid.inside(goal):
         raise PlanError("goal_outside", f"goal {tuple(np.round(goal_xy, 3))} is outside the grid {grid.extent}")

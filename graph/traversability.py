@@ -387,11 +387,18 @@ def analyse(points, robot_xy, config: GridConfig | None = None, bounds=None,
     cliff, edge = cliffs(st, dead, config)
     # The robot stands in its dead zone: what is seen there (its own body, noise) is no hazard.
     shadow = shadows((st["obstacle"] | cliff) & ~here, config)
-    safe = (st["occupied"] & ~st["obstacle"] & ~st["skewed"] & ~st["drop"] & ~shadow) | dead
+    # Where it stood before, the blind disc is floor for sure, but a centre there may still
+    # overhang a drop or touch a wall found since: those keep their shadow.
+    safe = (st["occupied"] & ~st["obstacle"] & ~st["skewed"] & ~st["drop"] & ~shadow) | here | (before & ~shadow)
 
     rc = np.floor((robot_xy[::-1] - np.array(origin)[::-1]) / res).astype(int)
     robot_cell = (int(rc[0]), int(rc[1])) if (0 <= rc[0] < shape[0] and 0 <= rc[1] < shape[1]) else None
-    reachable = component_of(safe, robot_cell, _RING4)
+    # A scan from where it stands can put it in a shadow (an obstacle seen only now): it may
+    # still back out the way a robot would, over floor cells within a radius of its dead
+    # zone that are shadow but no hazard themselves, to the safe floor beyond.
+    way_out = discs(origin, shape, res, robot_xy[None], config.dead_zone_radius + config.robot_radius)
+    way_out &= st["occupied"] & ~st["obstacle"] & ~st["skewed"] & ~st["drop"] & ~cliff
+    reachable = component_of(safe | way_out, robot_cell, _RING4)
     # Where to look next: sparse cells (the seed's explore voxels) and the unknown edge of
     # the seen floor (a weak laser's floor ends abruptly at its range: no sparse fringe),
     # but not unknown space just behind an obstacle (occlusion), nor anything by a drop.

@@ -32,7 +32,8 @@ from tests.render_tri import Camera, Scene, render_stripes, turntable_frame
 class Wheels:
     linear_drift: float = 0.005       # the seed's measured 0.5 % (odometry under-reads distance)
     rotational_drift: float = 0.007   # and 0.7 % of rotation
-    noise: float = 0.002              # m and rad per step, random
+    noise: float = 0.001              # m per step, random (a stepper drive: little beyond the drift)
+    turn_noise: float = 0.0005        # rad per step, random
     step: float = 0.05                # m (or rad / 4) of motion per odometry message
 
 
@@ -140,7 +141,7 @@ class SimRobot:
                 a = amount / n
                 cmd = np.array([a, 0.0, 0.0]) if kind == "drive" else np.array([0.0, 0.0, a])
                 slip = (np.array([1 + w.linear_drift, 1, 1 + w.rotational_drift]) * cmd
-                        + self.rng.normal(0, w.noise, 3) * (abs(a) > 0) * [1, 0.5, 1])
+                        + self.rng.normal(0, 1, 3) * (abs(a) > 0) * [w.noise, 0.5 * w.noise, w.turn_noise])
                 self.truth = compose(self.truth, slip)
                 self.odom = compose(self.odom, cmd)
                 self.driven += abs(a) if kind == "drive" else 0.0
@@ -194,14 +195,15 @@ def explore(session: zenoh.Session, name: str, scene: Scene, start, *, max_scans
 
 
 def coverage(scene: Scene, grid: TraversabilityMap, start, radius: float = 0.15) -> dict:
-    """Share of the truly free floor reachable from the start that the grid calls reachable,
-    and the grid's reachable cells that are not truly free (unsafe claims)."""
+    """Share of the truly free floor reachable from the start that the grid's safe floor
+    connected to the start covers, and those safe cells that are not truly free (unsafe)."""
     from scipy import ndimage
 
     from proto.models import GRID_CODES
 
     cells = np.asarray(grid.cells)
     h, w = cells.shape
+    safe = (cells == GRID_CODES["reachable"]) | (cells == GRID_CODES["safe"])
     yy, xx = np.mgrid[0:h, 0:w]
     xy = np.column_stack([grid.origin_x + (xx.ravel() + 0.5) * grid.resolution,
                           grid.origin_y + (yy.ravel() + 0.5) * grid.resolution])
@@ -209,8 +211,11 @@ def coverage(scene: Scene, grid: TraversabilityMap, start, radius: float = 0.15)
     labels, _ = ndimage.label(free)
     s = np.floor((np.asarray(start[:2]) - [grid.origin_x, grid.origin_y]) / grid.resolution).astype(int)
     true_reach = labels == labels[s[1], s[0]] if free[s[1], s[0]] else free
-    claimed = cells == GRID_CODES["reachable"]
+    # what the map says a robot can reach from the start (the final position may be boxed in)
+    mapped, _ = ndimage.label(safe)
+    claimed = (mapped == mapped[s[1], s[0]]) & safe if safe[s[1], s[0]] else cells == GRID_CODES["reachable"]
     return {"coverage": float((claimed & true_reach).sum() / max(true_reach.sum(), 1)),
-            "unsafe_cells": int((claimed & ~scene.free(xy, radius * 0.5).reshape(h, w)).sum()),
+            # safe cells where the robot's disc would touch something (a collision if it went there)
+            "unsafe_cells": int((claimed & ~scene.free(xy, radius).reshape(h, w)).sum()),
             "reachable_m2": float(claimed.sum() * grid.resolution ** 2),
             "free_m2": float(true_reach.sum() * grid.resolution ** 2)}
