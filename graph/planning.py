@@ -130,6 +130,16 @@ def octile(cells, goal) -> np.ndarray:
     return hi + (SQRT2 - 1.0) * lo
 
 
+def _endpoints(passable, start, goal):
+    """(passable as bool, start, goal as int tuples); passable None when an end is blocked."""
+    passable = np.asarray(passable, bool)
+    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
+    _check(passable, start, goal)
+    if not (passable[start] and passable[goal]):
+        return None, start, goal
+    return passable, start, goal
+
+
 def _check(passable: np.ndarray, *cells) -> None:
     h, w = passable.shape
     for r, c in cells:
@@ -147,12 +157,10 @@ def astar(passable, start, goal) -> Path | None:
     Ties in f are broken towards the smaller h (deeper nodes): fewer expansions on open
     floor, still optimal.
     """
-    passable = np.asarray(passable, bool)
-    h, w = passable.shape
-    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
-    _check(passable, start, goal)
-    if not (passable[start] and passable[goal]):
+    passable, start, goal = _endpoints(passable, start, goal)
+    if passable is None:
         return None
+    h, w = passable.shape
     # Corner-free 8-moves connect exactly the 4-connected cells: one label answers "no
     # path" without exhausting the start's region in Python.
     labels, _ = ndimage.label(passable, _RING4)
@@ -240,12 +248,10 @@ def cost_to_go(passable, goal) -> np.ndarray:
 
 def dijkstra(passable, start, goal) -> Path | None:
     """Reference shortest path (scipy.sparse.csgraph), same moves and costs as ``astar``."""
-    passable = np.asarray(passable, bool)
-    h, w = passable.shape
-    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
-    _check(passable, start, goal)
-    if not (passable[start] and passable[goal]):
+    passable, start, goal = _endpoints(passable, start, goal)
+    if passable is None:
         return None
+    h, w = passable.shape
     s, t = start[0] * w + start[1], goal[0] * w + goal[1]
     dist, pred = _csgraph_dijkstra(grid_graph(passable).tocsr(), indices=s, return_predecessors=True)
     if not np.isfinite(dist[t]):
