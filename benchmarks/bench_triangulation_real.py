@@ -286,7 +286,14 @@ def main(argv=None) -> int:
                     help="figure of the cloud ('' for none)")
     ap.add_argument("--laser-plane", choices=("fitted", "shipped"), default="fitted")
     ap.add_argument("--speed", action="store_true", help="only the frames/s of a 972 x 1296 RGB frame")
+    ap.add_argument("--falloff", default=None, help="also draw the seed scanner's accuracy falloff to this PNG")
     args = ap.parse_args(argv)
+    if args.falloff:
+        from frontends.scanner_design import falloff_png
+        from frontends.triangulation import ScannerConfig
+
+        falloff_png(args.falloff, ScannerConfig())
+        print(f"wrote {args.falloff}")
     if args.speed:
         for name, row_step, fps in speed():
             print(f"stripe_image 972x1296 RGB, {name} response, row_step {row_step}: {fps:.0f} frames/s (shared machine)")

@@ -396,8 +396,13 @@ def analyse(points, robot_xy, config: GridConfig | None = None, bounds=None,
     # A scan from where it stands can put it in a shadow (an obstacle seen only now): it may
     # still back out the way a robot would, over floor cells within a radius of its dead
     # zone that are shadow but no hazard themselves, to the safe floor beyond.
+    # Only away from the hazards: no cell of the way out is nearer to one than the robot is.
     way_out = discs(origin, shape, res, robot_xy[None], config.dead_zone_radius + config.robot_radius)
     way_out &= st["occupied"] & ~st["obstacle"] & ~st["skewed"] & ~st["drop"] & ~cliff
+    hazard = st["obstacle"] | cliff
+    if robot_cell is not None and hazard.any() and way_out.any():
+        clear = ndimage.distance_transform_edt(~hazard)
+        way_out &= clear >= clear[robot_cell]
     reachable = component_of(safe | way_out, robot_cell, _RING4)
     # Where to look next: sparse cells (the seed's explore voxels) and the unknown edge of
     # the seen floor (a weak laser's floor ends abruptly at its range: no sparse fringe),
