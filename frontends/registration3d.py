@@ -141,9 +141,10 @@ class ZLockConfig(BaseModel):
     max_sigma_xy: float = Field(0.05, gt=0, description="gate, m: larger position sigma means degenerate")
     max_sigma_theta: float = Field(float(np.radians(1.0)), gt=0, description="gate, rad: same for yaw")
     max_odometry_nees: float | None = Field(
-        30.0, gt=0, description="gate: the registration's distance from the guess, squared in the odometry "
-                                "covariance (about 5 sigma); catches a plausible fit at the wrong place "
-                                "(a similar room, a symmetric corridor). None: off")
+        100.0, gt=0, description="gate: the registration's distance from the guess, squared in the odometry "
+                                 "covariance (about 10 sigma); catches a plausible fit at the wrong place "
+                                 "(a similar room, a symmetric corridor). 30 (5 sigma) refused right fits "
+                                 "after long drives in the exploration benchmark (NEES 30-43). None: off")
     covariance: Literal["gicp", "open3d"] = Field(
         "gicp", description="gicp: inverse Gauss-Newton Hessian of the SE(2) cost, times its residual "
                             "variance; open3d: get_information_matrix_from_point_clouds (point-to-point, "
