@@ -629,7 +629,7 @@ def _fetch_map(session, robot: str, timeout: float) -> bytes:
     from .errors import ServiceUnavailable  # noqa: PLC0415
     from .replay import error_from_reply  # noqa: PLC0415
 
-    for reply in session.get(keys.map(robot), timeout=timeout):
+    for reply in session.get(keys.map(robot) + "?format=file", timeout=timeout):
         if reply.ok is None:
             raise error_from_reply(wire.decode(reply.err.payload.to_bytes(), expected=ErrorReply))
         return reply.ok.payload.to_bytes()

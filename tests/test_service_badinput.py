@@ -170,7 +170,8 @@ def test_invalid_robot_names_are_logged_and_counted(harness, key, caplog):
     h.put(key, wire.encode(odom(0) if key.endswith("odom") else scan(0)))
     assert wait_until(lambda: h.service.unattributed["invalid_key"] == 1)
     assert h.service.robots == []
-    assert any("invalid_key" in r.getMessage() for r in caplog.records)
+    # the count comes first, the log line just after it on zenoh's thread: wait for it too
+    assert wait_until(lambda: any("invalid_key" in r.getMessage() for r in caplog.records))
     h.assert_serves("good")
     published = [k for k in wild.keys if "/errors" in k or "/ack" in k]
     assert published == [], published
