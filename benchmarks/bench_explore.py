@@ -7,7 +7,8 @@ A simulated Project 88 robot (tests/explore_sim.py) in the rendered flat of
 tests/render_tri.py (two rooms, a desk with books, cables, a bridge, a mirror, a black
 shiny mat, a stairwell) scans with its turntable (stripes rendered at its true pose),
 asks zenloc/<robot>/explore where to go, follows the path it returns on dead reckoning
-with slipping wheels, and repeats until the service says no frontier is left. Reported
+with slipping wheels for at most --max-leg metres (the seed's robot hopped 30 cm), and
+repeats until the service says no frontier is left. Reported
 per run: scans, whether it finished, the share of the truly free floor (reachable from
 the start for a 0.15 m robot) the final grid calls reachable, grid cells called
 reachable where a robot would touch something (unsafe), the closest the true robot came
@@ -36,11 +37,12 @@ from tests.render_tri import flat_scene  # noqa: E402
 START = (1.2, 1.0, 0.0)
 
 
-def run_one(seed: int, steps: int, max_scans: int):
+def run_one(seed: int, steps: int, max_scans: int, max_leg: float = 1.5):
     scene = flat_scene(seed)
     service_settings, robot_settings = loopback_pair()
     with ZenlocService(service_settings) as service, open_session(robot_settings) as session:
-        run = explore(session, f"explorer{seed}", scene, START, max_scans=max_scans, steps=steps, seed=seed)
+        run = explore(session, f"explorer{seed}", scene, START, max_scans=max_scans, steps=steps, seed=seed,
+                      max_leg=max_leg)
         status = service.robot_status(f"explorer{seed}")
     return scene, run, coverage(scene, run.grid, START), status
 
@@ -80,14 +82,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--steps", type=int, default=180, help="turntable steps per scan")
-    ap.add_argument("--max-scans", type=int, default=60)
+    ap.add_argument("--max-scans", type=int, default=80)
+    ap.add_argument("--max-leg", type=float, default=1.5, help="m driven on dead reckoning before the next scan")
     ap.add_argument("--png", type=Path, default=None, help="draw the first run's final grid")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     rows = []
     for i, seed in enumerate(args.seeds):
-        scene, run, cov, status = run_one(seed, args.steps, args.max_scans)
+        scene, run, cov, status = run_one(seed, args.steps, args.max_scans, args.max_leg)
         err = run.pose_errors()
         rows.append((f"flat_scene({seed})", f"{run.scans}", "yes" if run.done else "no",
                      f"{cov['coverage'] * 100:.0f} % of {cov['free_m2']:.1f} m^2", f"{cov['unsafe_cells']}",

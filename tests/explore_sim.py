@@ -150,9 +150,14 @@ class SimRobot:
                     self.min_clearance, self.closest_at = c, self.truth.copy()
                 self._publish_odom()
 
-    def follow(self, points: np.ndarray) -> None:
-        """Drive along the waypoints (map frame) from the service's estimate of where it is."""
+    def follow(self, points: np.ndarray, max_leg: float = math.inf) -> None:
+        """Drive along the waypoints (map frame) from the service's estimate of where it is,
+        at most ``max_leg`` metres: dead reckoning drifts with distance, so a long way is
+        done in hops with a scan (and a fresh plan) between them."""
         pts = np.asarray(points, float)
+        if len(pts) > 1 and math.isfinite(max_leg):
+            run = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+            pts = pts[: max(2, int(np.searchsorted(run, max_leg, side="right")))]
         # the grid path has a waypoint per cell: keep the corners
         keep = [0] + [i for i in range(1, len(pts) - 1)
                       if np.linalg.norm(np.diff(pts[i - 1:i + 2], 2, axis=0)) > 1e-6] + [len(pts) - 1]
@@ -169,7 +174,8 @@ class SimRobot:
             est = compose(est, [d, 0.0, 0.0])
 
 
-def explore(session: zenoh.Session, name: str, scene: Scene, start, *, max_scans: int = 20, **kw) -> ExploreRun:
+def explore(session: zenoh.Session, name: str, scene: Scene, start, *, max_scans: int = 20, max_leg: float = 1.5,
+            **kw) -> ExploreRun:
     t0 = time.perf_counter()
     with SimRobot(session, name, scene, start, **kw) as robot:
         run = ExploreRun(scans=0, done=False)
@@ -187,7 +193,7 @@ def explore(session: zenoh.Session, name: str, scene: Scene, start, *, max_scans
             run.targets.append((target.target.x, target.target.y))
             if target.path is None or not target.path.success:
                 break            # a frontier it cannot reach: nothing more to do
-            robot.follow(target.path.points)
+            robot.follow(target.path.points, max_leg)
         run.driven, run.min_clearance, run.closest_at = robot.driven, robot.min_clearance, robot.closest_at
         run.grid = query_one(session, keys.map(name) + "?format=grid", TraversabilityMap, robot.timeout)
     run.seconds = time.perf_counter() - t0
