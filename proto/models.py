@@ -631,26 +631,7 @@ def parse_pose_query(parameters: str) -> PoseQuery:
     parameters raise ValidationFailed rather than being ignored: a typo like
     "stmap=..." must not silently return the latest pose.
     """
-    if not isinstance(parameters, str):
-        raise ValidationFailed(f"invalid PoseQuery: parameters must be str, got {type(parameters).__name__}")
-    fields: dict[str, str] = {}
-    for item in parameters.removeprefix("?").replace("&", ";").split(";"):
-        if not item:
-            continue
-        name, eq, value = item.partition("=")
-        if name.startswith("_"):  # zenoh-reserved (e.g. _time); not ours to judge
-            continue
-        if name != "stamp":
-            raise ValidationFailed(f"invalid PoseQuery: unknown parameter {name[:64]!r}", [(name[:64], "unknown parameter")])
-        if not eq or not value.strip():
-            raise ValidationFailed("invalid PoseQuery: stamp needs a value", [("stamp", "missing value")])
-        if name in fields:
-            raise ValidationFailed("invalid PoseQuery: stamp given twice", [("stamp", "repeated")])
-        fields[name] = value.strip()
-    try:
-        return PoseQuery.model_validate(fields)
-    except ValidationError as exc:
-        raise ValidationFailed.from_pydantic(exc, "PoseQuery") from None
+    return _parse_parameters(PoseQuery, parameters)
 
 
 class RelocalizeQuery(_Model):
