@@ -52,8 +52,10 @@ class SweepPipelineConfig(BaseModel):
     neighbours: NeighbourSweepConfig = NeighbourSweepConfig()
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
     keep_points: int = Field(20000, ge=0, description="deskewed points kept per keyframe (map, neighbours)")
-    # the planes of each deskewed sweep: the robot's plane map, searched by relocalization
-    planes: RegionGrowConfig = RegionGrowConfig()
+    # the planes of each deskewed sweep: the robot's plane map, searched by relocalization;
+    # growing over non-planar voxels on a plane finds the furniture that tells look-alike
+    # rooms apart (benchmarks/bench_plane_localize.py: 61 % -> 81 % found, none wrong)
+    planes: RegionGrowConfig = RegionGrowConfig(grow_nonplanar=True)
     localizer: PlaneLocalizerConfig = PlaneLocalizerConfig()
 
 
