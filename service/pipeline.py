@@ -73,6 +73,15 @@ class _KeyframeRecord:
     odom: np.ndarray
 
 
+@dataclass(frozen=True)
+class _Offset:
+    relative: np.ndarray
+    covariance: np.ndarray
+
+
+_AT_KEYFRAME = _Offset(np.zeros(3), np.zeros((3, 3)))
+
+
 class OdometryFusion:
     """Odometry moves the published pose: the fuser's prediction, per message.
 
@@ -130,6 +139,10 @@ class OdometryFusion:
             if self.fuser.initialized and self.fuser.stamp is None:
                 self.fuser.stamp = stamp
         return pose, world_cov
+
+    def _place_keyframe(self, key: int, odom_pose, stamp: float):
+        """_place for a scan that is a keyframe itself (sweeps, turntable scans): no offset."""
+        return self._place(self.graph.pose(key), self.graph.marginal_covariance(key), _AT_KEYFRAME, odom_pose, stamp)
 
     def _scan_odometry(self, stamp: float, odom_pose) -> np.ndarray:
         """A scan's odometry pose (its own, or the stream's at its stamp); refuses time going back."""

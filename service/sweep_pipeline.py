@@ -68,12 +68,6 @@ class SweepKeyframe:
     planes: list[Plane]        # segmented from the deskewed sweep, in its base frame
 
 
-@dataclass(frozen=True)
-class _Local:
-    relative: np.ndarray
-    covariance: np.ndarray
-
-
 class SweepPipeline(OdometryFusion):
     """Same queries as service.pipeline.RobotPipeline (pose, trajectory); sweeps instead of scans."""
 
@@ -121,8 +115,7 @@ class SweepPipeline(OdometryFusion):
         self.keyframes.append(SweepKeyframe(result.key, stamp, cloud, result.flags,
                                             self._planes(result.deskewed, viewpoint)))
         self.graph.add_scan(stamp, result.key, np.zeros(3))
-        pose, world_cov = self._place(self.graph.pose(result.key), self.graph.marginal_covariance(result.key),
-                                      _Local(np.zeros(3), np.zeros((3, 3))), odom_pose, stamp)
+        pose, world_cov = self._place_keyframe(result.key, odom_pose, stamp)
         self.scans_processed += 1
         self.last_result = result
         return ScanOutcome(stamp, pose, world_cov, result.key, 0, 0, result.match is not None,

@@ -64,12 +64,6 @@ class ScanRecord:
     registration: object        # ZLockResult (None for the first scan)
 
 
-@dataclass(frozen=True)
-class _Local:
-    relative: np.ndarray
-    covariance: np.ndarray
-
-
 class TurntablePipeline(OdometryFusion):
     def __init__(self, name: str, config: TurntablePipelineConfig | None = None):
         self.name = name
@@ -169,9 +163,7 @@ class TurntablePipeline(OdometryFusion):
         self._scan_odom[key] = cur.odom0
         self.scans.append(ScanRecord(key, cur.stamp0, pts, reg))
         self.graph.add_scan(cur.stamp0, key, np.zeros(3))
-        pose = self.graph.pose(key)
-        self._place(pose, self.graph.marginal_covariance(key), _Local(np.zeros(3), np.zeros((3, 3))),
-                    cur.odom0, cur.stamp0)
+        self._place_keyframe(key, cur.odom0, cur.stamp0)
         self._grid = None
         return key
 
