@@ -5,6 +5,8 @@
     zenloc/<robot>/pose            pub   PoseEstimate2D  service -> *, at odometry rate
                                    query PoseEstimate2D  latest, or ``?stamp=<float>``
                                                          for the pose at a time
+    zenloc/<robot>/tf              pub   Transform2D     service -> *, map -> odom (REP-105), after
+                                                         each correction; query: the latest
     zenloc/<robot>/trajectory      query Trajectory2D
     zenloc/<robot>/errors          pub   ErrorReply      service -> *, per rejected input
     zenloc/<robot>/ack             pub   ScanAck         service -> *, once per processed
@@ -37,6 +39,8 @@ __all__ = [
     "ODOM_ALL",
     "SCAN_ALL",
     "POSE_QUERY_ALL",
+    "TF_QUERY_ALL",
+    "tf",
     "TRAJECTORY_QUERY_ALL",
     "ROBOT_STATUS_ALL",
     "EXPLORE_QUERY_ALL",
@@ -61,10 +65,10 @@ __all__ = [
 
 PREFIX = "zenloc"
 
-Kind = Literal["odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize", "explore",
-               "plan"]
-KINDS: tuple[str, ...] = ("odom", "scan", "pose", "trajectory", "errors", "ack", "status", "map", "relocalize",
-                          "explore", "plan")
+Kind = Literal["odom", "scan", "pose", "tf", "trajectory", "errors", "ack", "status", "map", "relocalize",
+               "explore", "plan"]
+KINDS: tuple[str, ...] = ("odom", "scan", "pose", "tf", "trajectory", "errors", "ack", "status", "map",
+                          "relocalize", "explore", "plan")
 # kinds that are a single chunk after the robot (scan takes a sensor chunk)
 _ROBOT_LEAF_KINDS = frozenset(KINDS) - {"scan"}
 
@@ -75,6 +79,7 @@ SCAN_ALL = f"{PREFIX}/*/scan/*"
 # on two threads and can interleave them).
 INPUT_ALL = f"{PREFIX}/*/**"
 POSE_QUERY_ALL = f"{PREFIX}/*/pose"
+TF_QUERY_ALL = f"{PREFIX}/*/tf"
 TRAJECTORY_QUERY_ALL = f"{PREFIX}/*/trajectory"
 ROBOT_STATUS_ALL = f"{PREFIX}/*/status"
 MAP_QUERY_ALL = f"{PREFIX}/*/map"
@@ -104,6 +109,10 @@ def scan(robot: str, sensor: str) -> str:
 
 def pose(robot: str) -> str:
     return _robot_key(robot, "pose")
+
+
+def tf(robot: str) -> str:
+    return _robot_key(robot, "tf")
 
 
 def trajectory(robot: str) -> str:

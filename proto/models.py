@@ -46,6 +46,7 @@ __all__ = [
     "SpinningSweep",
     "Odometry2D",
     "PoseEstimate2D",
+    "Transform2D",
     "Trajectory2D",
     "ScanAck",
     "ErrorReply",
@@ -528,6 +529,22 @@ class PoseEstimate2D(_PoseLike, _Model):
         description="graph: optimised keyframe; fused: graph + odometry since; odometry: no graph yet; "
                     "relocalize: found by a search of the saved map"
     )
+
+
+class Transform2D(_PoseLike, _Model):
+    """A planar transform between two REP-105 frames: a point p in ``child_frame_id``
+    coordinates is R(theta) p + (x, y) in ``frame_id`` coordinates.
+
+    The service publishes map -> odom (the correction the graph makes to the robot's own
+    odometry), as a ROS localization node does, so odometry-frame consumers can be lifted
+    into the map: T_map_base = T_map_odom * T_odom_base."""
+
+    stamp: Finite = Field(gt=0, description=_STAMP)
+    x: Finite = Field(description="metres, in frame_id")
+    y: Finite = Field(description="metres, in frame_id")
+    theta: Finite = Field(description="radians")
+    frame_id: FrameName = "map"
+    child_frame_id: FrameName = "odom"
 
 
 class Trajectory2D(_Model):

@@ -54,6 +54,7 @@ from .models import (
     Pose2D,
     Pose3D,
     PoseEstimate2D,
+    Transform2D,
     PoseQuery,
     RelocalizeQuery,
     RelocalizeResult2D,
@@ -92,6 +93,7 @@ TYPE_IDS: dict[type, int] = {
     Path2D: 19,
     ExploreTarget: 20,
     MapQuery: 21,
+    Transform2D: 22,
 }
 _BY_ID: dict[int, type] = {v: k for k, v in TYPE_IDS.items()}
 

@@ -48,6 +48,7 @@ from proto.models import (
     ServiceStatus,
     SpinningSweep,
     Trajectory2D,
+    Transform2D,
     TurntableFrame,
     parse_map_query,
     parse_plan_query,
@@ -165,7 +166,7 @@ def _robot_chunk(key: str) -> Optional[str]:
 
 #: what the input subscriber listens to; _input_kind sorts it out
 INPUT_ALL = keys.INPUT_ALL
-_OUTPUT_KINDS = frozenset(("pose", "ack", "errors", "status", "trajectory", "map", "relocalize"))
+_OUTPUT_KINDS = frozenset(("pose", "tf", "ack", "errors", "status", "trajectory", "map", "relocalize"))
 
 
 def _input_kind(key: str) -> Optional[str]:
@@ -203,6 +204,7 @@ class _Robot:
         # Acks drive the replay's flow control: block rather than drop under congestion.
         self.ack_pub = session.declare_publisher(keys.ack(name), congestion_control=zenoh.CongestionControl.BLOCK)
         self.err_pub = session.declare_publisher(keys.errors(name))
+        self.tf_pub = session.declare_publisher(keys.tf(name))
 
         self.cond = threading.Condition()  # guards everything below up to the snapshot
         self.queue: deque = deque()
@@ -222,6 +224,8 @@ class _Robot:
 
         self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
         self.latest: Optional[bytes] = None  # encoded PoseEstimate2D, ready to reply
+        self.latest_tf: Optional[bytes] = None  # encoded Transform2D map -> odom
+        self._map_odom: Optional[np.ndarray] = None  # the last one published, [x, y, theta]
         self.history = PoseHistory()
 
         self.thread = threading.Thread(target=self._run, name=f"zenloc-{name}", daemon=True)
@@ -283,6 +287,12 @@ class _Robot:
             raise NotReady(f"no pose for robot {self.name!r} at {stamp:.6f}: the buffered span is {where}")
         pose, cov = found
         return wire.encode(_estimate(stamp, pose, cov, "fused"))
+
+    def tf_reply(self) -> bytes:
+        data = self.latest_tf
+        if data is None:
+            raise NotReady(f"robot {self.name!r} has no map -> odom transform yet (needs a scan and odometry)")
+        return data
 
     def status(self) -> RobotStatus:
         with self.cond:
@@ -384,6 +394,24 @@ class _Robot:
                 self.history.append(msg.stamp, est.as_array(), est.covariance)
             self.latest = data
         self.pose_pub.put(data)
+        if est.source == "fused":
+            self._publish_map_odom(msg, est)
+
+    def _publish_map_odom(self, odom: Odometry2D, est: PoseEstimate2D) -> None:
+        """map -> odom = T_map_base * T_odom_base^-1, published when it moved (after corrections:
+        between scans the fuser only composes odometry, so it stays put)."""
+        t = est.theta - odom.theta
+        c, s = math.cos(t), math.sin(t)
+        correction = np.array([est.x - (c * odom.x - s * odom.y), est.y - (s * odom.x + c * odom.y),
+                               math.atan2(math.sin(t), math.cos(t))])
+        last = self._map_odom
+        if last is not None and abs(last[0] - correction[0]) < 1e-4 and abs(last[1] - correction[1]) < 1e-4 \
+                and abs(math.remainder(last[2] - correction[2], math.tau)) < 1e-5:
+            return
+        self._map_odom = correction
+        data = wire.encode(Transform2D(stamp=odom.stamp, x=correction[0], y=correction[1], theta=correction[2]))
+        self.latest_tf = data
+        self.tf_pub.put(data)
 
     def _scan(self, msg: LaserScan2D | SpinningSweep | TurntableFrame, key: str) -> None:
         t0 = time.perf_counter()
@@ -444,7 +472,7 @@ class _Robot:
         self.backend.close(timeout)
 
     def undeclare(self) -> None:
-        for pub in (self.pose_pub, self.ack_pub, self.err_pub):
+        for pub in (self.pose_pub, self.tf_pub, self.ack_pub, self.err_pub):
             try:
                 pub.undeclare()
             except Exception:  # session already closed
@@ -568,6 +596,7 @@ class ZenlocService:
             origin = zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY
             self._subscribers.append(s.declare_subscriber(INPUT_ALL, self._on_input, allowed_origin=origin))
             self._queryables.append(s.declare_queryable(keys.POSE_QUERY_ALL, self._on_pose_query))
+            self._queryables.append(s.declare_queryable(keys.TF_QUERY_ALL, self._on_tf_query))
             self._queryables.append(s.declare_queryable(keys.TRAJECTORY_QUERY_ALL, self._on_trajectory_query))
             self._queryables.append(s.declare_queryable(keys.ROBOT_STATUS_ALL, self._on_robot_status_query))
             self._queryables.append(s.declare_queryable(keys.MAP_QUERY_ALL, self._on_map_query))
@@ -828,6 +857,21 @@ class ZenlocService:
             for robot, key in targets:
                 try:
                     query.reply(key, robot.pose_reply(req.stamp))
+                except NotReady:
+                    if concrete:
+                        raise
+        except Exception as exc:
+            self._query_failed(query, exc)
+        finally:
+            query.drop()
+
+    def _on_tf_query(self, query: zenoh.Query) -> None:
+        try:
+            _check_no_parameters(query)
+            targets, concrete = self._targets(query, keys.tf)
+            for robot, key in targets:
+                try:
+                    query.reply(key, robot.tf_reply())
                 except NotReady:
                     if concrete:
                         raise
