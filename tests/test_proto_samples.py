@@ -18,6 +18,7 @@ from proto import (
     Pose2D,
     Pose3D,
     PoseEstimate2D,
+    Transform2D,
     PoseQuery,
     RelocalizeQuery,
     RelocalizeResult2D,
@@ -142,6 +143,7 @@ def samples() -> dict[str, object]:
                                  frontier_centroid=Pose2D(x=1.5, y=2.5)),
         "explore_done": ExploreTarget(robot="r1", stamp=3.0, done=True),
         "map_query": MapQuery(format="png"),
+        "map_to_odom": Transform2D(stamp=976052883.1, x=0.2, y=-0.1, theta=0.01),
     }
 
 
