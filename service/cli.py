@@ -9,7 +9,14 @@
     zenloc status  [--connect EP] [--robot NAME]
     zenloc map save ROBOT FILE [--connect EP]      zenloc map info FILE
     zenloc relocalize ROBOT [--x X --y Y --theta T] [--connect EP]
+    zenloc convert LOG OUT                        a CARMEN log as a ROS 2 bag (OUT.bag: ROS 1)
+    zenloc register SOURCE TARGET [--zlock] [--max-distance M] [--json FILE]
     zenloc serve ... [--data-dir DIR | --map FILE]
+    zenloc router  [--listen tls/0.0.0.0:7447] [--users FILE] [--tls-cert F --tls-key F]
+    zenloc certs   DIR --host NAME [--host ADDR ...]
+
+Every command that connects takes --user/--password-file/--tls-ca (or ZENLOC_USER,
+ZENLOC_PASSWORD_FILE, ZENLOC_TLS_CA) to log in to a secured router or service.
 
 Errors end the command with one line on stderr (``zenloc: error: ...``) and an
 exit code from one table (see ``exit_code``):
@@ -355,6 +362,28 @@ def _write_json(path: Path, figures: dict) -> None:
         raise DataError(f"cannot write {path}: {exc}") from None
 
 
+# --------------------------------------------------------------------------- connecting
+
+USER_OPT = typer.Option(None, "--user", envvar="ZENLOC_USER",
+                        help="account to log in with (a router or service started with --users)")
+PASSWORD_OPT = typer.Option(None, "--password-file", envvar="ZENLOC_PASSWORD_FILE",
+                            help="file whose first line is the account's password")
+TLS_CA_OPT = typer.Option(None, "--tls-ca", envvar="ZENLOC_TLS_CA",
+                          help="CA certificate (PEM) that signed the router's, for tls/ endpoints")
+
+
+def _client_settings(connect: Optional[list[str]], user: Optional[str], password_file: Optional[Path],
+                     tls_ca: Optional[Path], mode: str = "peer"):
+    """Settings of a session that connects to the service (or its router), logged in if asked."""
+    from .session import DEFAULT_CONNECT, TlsSettings, ZenohSettings  # noqa: PLC0415
+
+    try:
+        return ZenohSettings(mode=mode, connect=connect or DEFAULT_CONNECT, user=user, password_file=password_file,
+                             tls=TlsSettings(root_ca=tls_ca) if tls_ca is not None else None)
+    except ValidationError as exc:
+        raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+
+
 # --------------------------------------------------------------------------- commands
 
 
@@ -378,6 +407,15 @@ def serve(
                                             "(written before each scan is acked; resumed on restart)"),
     map_file: Optional[Path] = typer.Option(None, "--map", help="localize every robot on this saved map "
                                             "(zenloc map save), frozen, instead of mapping"),
+    user: Optional[str] = USER_OPT,
+    password_file: Optional[Path] = PASSWORD_OPT,
+    tls_ca: Optional[Path] = TLS_CA_OPT,
+    users: Optional[Path] = typer.Option(None, "--users", envvar="ZENLOC_USERS",
+                                         help="robots connect to this service directly: their user:password "
+                                         "file; each account may only publish under zenloc/<account>/"),
+    service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="certificate (PEM) for tls/ listeners"),
+    tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the localization service until Ctrl-C or SIGTERM."""
@@ -395,6 +433,12 @@ def serve(
             z["mode"] = mode
         if scouting is not None:
             z["multicast_scouting"] = scouting
+        z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
+        if users is not None:
+            from .access import AccessControl  # noqa: PLC0415
+
+            z["users_file"] = str(users)
+            z["access"] = AccessControl.from_users(users, service_user).model_dump()
         updates = {"zenoh": z}
         if max_queue is not None:
             updates["max_queue"] = max_queue
@@ -427,6 +471,72 @@ def serve(
                 signal.signal(s, handler)
 
 
+def _security(user, password_file, tls_ca, tls_cert, tls_key, tls: Optional[dict]) -> dict:
+    """The ZenohSettings fields that the login and TLS flags set (only those given)."""
+    out: dict = {}
+    if user is not None or password_file is not None:
+        out["user"] = user
+        out["password_file"] = None if password_file is None else str(password_file)
+    tls = dict(tls or {})
+    for field, value in (("root_ca", tls_ca), ("certificate", tls_cert), ("private_key", tls_key)):
+        if value is not None:
+            tls[field] = str(value)
+    if tls:
+        out["tls"] = tls
+    return out
+
+
+@app.command()
+def router(
+    listen: Optional[list[str]] = typer.Option(None, "--listen", help="endpoint to listen on (repeatable); "
+                                               "default tcp/0.0.0.0:7447; tls/... with --tls-cert"),
+    users: Optional[Path] = typer.Option(None, "--users", envvar="ZENLOC_USERS",
+                                         help="user:password file: every session must log in with one of its "
+                                         "accounts; each account but the service's is a robot that may only "
+                                         "publish under zenloc/<account>/"),
+    service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
+    tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
+    zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
+    log_level: str = typer.Option("INFO", "--log-level"),
+) -> None:
+    """Run the LAN's zenoh router (robots and the service connect to it as clients)."""
+    with _handled():
+        _setup_logging(log_level, rich_output=False)
+        from .router import router_settings, run_router  # noqa: PLC0415
+        from .session import TlsSettings  # noqa: PLC0415
+
+        try:
+            tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
+            settings = router_settings(listen, users, service_user, tls, zenoh_config)
+        except ValidationError as exc:
+            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        stop = threading.Event()
+        previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            run_router(settings, stop)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+
+@app.command()
+def certs(
+    directory: Path = typer.Argument(..., metavar="DIR", help="where ca.pem, router.pem and router.key go"),
+    host: list[str] = typer.Option(..., "--host", help="a name or address the router is reached by "
+                                   "(repeatable)"),
+    days: int = typer.Option(825, "--days", help="validity"),
+) -> None:
+    """Make a private CA and a router certificate for zenoh TLS (needs openssl)."""
+    with _handled():
+        from .certs import make_certificates  # noqa: PLC0415
+
+        c = make_certificates(directory, host, days)
+        console.print(f"CA {c.ca} (give it to the service and every robot: --tls-ca)\n"
+                      f"router certificate {c.certificate}, key {c.private_key} (zenloc router --tls-cert "
+                      f"--tls-key)", highlight=False)
+
+
 def _load_config(config: Optional[Path], matcher: Optional[str]):
     """The service config from --config FILE.json (or the defaults), with --matcher applied."""
     from .server import ServiceConfig  # noqa: PLC0415
@@ -455,9 +565,56 @@ def _first_problem(exc: ValidationError) -> str:
     return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"
 
 
+LOG_HELP = "CARMEN log (.clf, .gz or .bz2) or ROS bag (.bag, .db3, .mcap, or a rosbag2 directory)"
+SCAN_TOPIC_OPT = typer.Option(None, "--scan-topic", help="bag: the LaserScan topic (default: the only one)")
+ODOM_TOPIC_OPT = typer.Option(None, "--odom-topic", help="bag: the Odometry topic (default: the only one; "
+                              "none: tf odom -> base_link)")
+
+
+def _need_input(path: Path) -> None:
+    from .rosbag import is_bag  # noqa: PLC0415
+
+    if not (is_bag(path) and path.exists()):
+        _need_file(path, "log")
+
+
+def _read_input(path: Path, seconds: Optional[float], scan_topic: Optional[str], odom_topic: Optional[str]):
+    """A CARMEN log (CarmenLog) or a ROS bag (BagStream), by what the path is."""
+    from .rosbag import is_bag, read_bag  # noqa: PLC0415
+
+    if not is_bag(path):
+        if scan_topic is not None or odom_topic is not None:
+            raise BadInput("--scan-topic and --odom-topic are for ROS bags")
+        return _read_log(path, seconds)
+    if seconds is not None and seconds <= 0:
+        raise BadInput("--seconds must be > 0")
+    data = read_bag(path, scan_topic=scan_topic, odom_topic=odom_topic)
+    if seconds is not None:
+        t0 = data.messages[0].stamp
+        data.messages = [m for m in data.messages if m.stamp - t0 <= seconds]
+    if not data.scans:
+        raise DataError(f"bag {path} has no laser scans in its first {seconds:g} s")
+    return data
+
+
+def _replay_any(session, name: str, data, **kw):
+    """replay_carmen for a log; replay_messages for a bag, with the scans' odometry poses (where
+    the bag's tf gives them) as the "odometry alone" baseline."""
+    from .replay import replay_carmen, replay_messages  # noqa: PLC0415
+    from .rosbag import BagStream  # noqa: PLC0415
+
+    if not isinstance(data, BagStream):
+        return replay_carmen(session, name, data, **kw)
+    result = replay_messages(session, name, data.messages, **kw)
+    odom = {s.seq: s.odom for s in data.scans}
+    if all(odom[q] is not None for q in result.seqs):
+        result.odom_poses = np.array([(odom[q].x, odom[q].y, odom[q].theta) for q in result.seqs]).reshape(-1, 3)
+    return result
+
+
 @app.command()
 def replay(
-    log_path: Path = typer.Argument(..., metavar="LOG", help="CARMEN log (.clf, .gz or .bz2)"),
+    log_path: Path = typer.Argument(..., metavar="LOG", help=LOG_HELP),
     robot: Optional[str] = typer.Option(None, "--robot", help="robot name (default: from the log's file name)"),
     connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
                                                 "(default: tcp/127.0.0.1:7447)"),
@@ -470,24 +627,28 @@ def replay(
     timeout: float = typer.Option(30.0, "--timeout", help="seconds to wait for an ack or the service"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the figures as JSON"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
+    scan_topic: Optional[str] = SCAN_TOPIC_OPT,
+    odom_topic: Optional[str] = ODOM_TOPIC_OPT,
+    user: Optional[str] = USER_OPT,
+    password_file: Optional[Path] = PASSWORD_OPT,
+    tls_ca: Optional[Path] = TLS_CA_OPT,
     log_level: str = typer.Option("WARNING", "--log-level"),
 ) -> None:
-    """Replay a CARMEN log to a running service; print and save the result."""
+    """Replay a CARMEN log or a ROS bag to a running service; print and save the result."""
     with _handled():
         _setup_logging(log_level)
-        from .replay import replay_carmen  # noqa: PLC0415
-        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+        from .session import open_session  # noqa: PLC0415
 
-        data = _read_log(log_path, seconds)
+        data = _read_input(log_path, seconds, scan_topic, odom_topic)
         rel = _read_relations(relations) if relations is not None else None
         name = robot or _default_robot(log_path)
-        try:
-            settings = ZenohSettings(mode=mode, connect=connect or DEFAULT_CONNECT)
-        except ValidationError as exc:
-            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        if user is not None and user != name:
+            raise BadInput(f"logged in as {user!r} but replaying as robot {name!r}: the router only lets "
+                           f"{user!r} publish under zenloc/{user}/ (use --robot {user})")
+        settings = _client_settings(connect, user, password_file, tls_ca, mode)
         with open_session(settings) as session, _progress(len(data.scans), f"replay {name}", progress) as update:
-            result = replay_carmen(session, name, data, realtime=realtime, window=window, timeout=timeout,
-                                   connect_timeout=min(timeout, 10.0), progress=update)
+            result = _replay_any(session, name, data, realtime=realtime, window=window, timeout=timeout,
+                                 connect_timeout=min(timeout, 10.0), progress=update)
         figures = _figures(result, log_path, seconds)
         _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
         if json_out is not None:
@@ -496,7 +657,7 @@ def replay(
 
 @app.command()
 def run(
-    log_path: Path = typer.Argument(..., metavar="LOG", help="CARMEN log (.clf, .gz or .bz2)"),
+    log_path: Path = typer.Argument(..., metavar="LOG", help=LOG_HELP),
     relations: Optional[Path] = typer.Option(None, "--relations", help="ground-truth relations to evaluate on"),
     trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM)"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="only the first N s of the log"),
@@ -511,16 +672,17 @@ def run(
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     map_out: Optional[Path] = typer.Option(None, "--map-out", help="save the map made from the log "
                                            "(for zenloc serve --map)"),
+    scan_topic: Optional[str] = SCAN_TOPIC_OPT,
+    odom_topic: Optional[str] = ODOM_TOPIC_OPT,
     log_level: str = typer.Option("WARNING", "--log-level"),
 ) -> None:
-    """Service and replay in one process, over two zenoh sessions on loopback."""
+    """Service and replay (a CARMEN log or a ROS bag) in one process, over two zenoh sessions on loopback."""
     with _handled():
         _setup_logging(log_level)
-        from .replay import replay_carmen  # noqa: PLC0415
         from .server import ZenlocService  # noqa: PLC0415
         from .session import loopback_pair, open_session  # noqa: PLC0415
 
-        _need_file(log_path, "log")
+        _need_input(log_path)
         if relations is not None:
             _need_file(relations, "relations file")
         name = robot or _default_robot(log_path)
@@ -528,11 +690,11 @@ def run(
         service_settings, robot_settings = loopback_pair()
         # the service first: its spare pipeline process imports while the log is read
         with ZenlocService(service_settings, cfg.pipeline) as service, open_session(robot_settings) as session:
-            data = _read_log(log_path, seconds)
+            data = _read_input(log_path, seconds, scan_topic, odom_topic)
             rel = _read_relations(relations) if relations is not None else None
             with _progress(len(data.scans), f"zenloc {name}", progress) as update:
-                result = replay_carmen(session, name, data, realtime=realtime, window=window, timeout=timeout,
-                                       progress=update, probe_latency=probe_latency)
+                result = _replay_any(session, name, data, realtime=realtime, window=window, timeout=timeout,
+                                     progress=update, probe_latency=probe_latency)
             status = service.robot_status(name)
             map_data = _fetch_map(session, name, timeout) if map_out is not None else None
         figures = _figures(result, log_path, seconds)
@@ -552,6 +714,74 @@ def run(
             _write_json(json_out, figures)
         if map_data is not None:
             _write_map(map_out, name, map_data)
+
+
+@app.command()
+def convert(
+    log_path: Path = typer.Argument(..., metavar="LOG", help="CARMEN log (.clf, .gz or .bz2)"),
+    out: Path = typer.Argument(..., metavar="OUT", help="the bag: OUT.bag is ROS 1, anything else a ROS 2 "
+                               "bag directory"),
+    storage: str = typer.Option("sqlite3", "--storage", help="ROS 2 storage: sqlite3 (.db3) or mcap"),
+    seconds: Optional[float] = typer.Option(None, "--seconds", help="only the first N s of the log"),
+) -> None:
+    """Write a CARMEN log as a ROS bag: /scan, /odom, /tf (odom -> base_link), /tf_static (the laser)."""
+    with _handled():
+        from .rosbag import read_bag, write_ros1_bag, write_ros2_bag  # noqa: PLC0415
+
+        data = _read_log(log_path, seconds)
+        if out.suffix == ".bag":
+            write_ros1_bag(out, data)
+        else:
+            write_ros2_bag(out, data, storage=storage)
+        bag = read_bag(out)
+        console.print(f"{out}: {len(bag.scans)} scans on {bag.scan_topic}, {len(bag.odometry)} odometry "
+                      f"on {bag.odom_source}, {bag.duration:.1f} s", highlight=False)
+
+
+def _matrix_table(title: str, m: np.ndarray, columns: tuple[str, ...] = (), fmt: str = "{:.6g}") -> Table:
+    table = Table(title=title, show_header=bool(columns))
+    for c in columns or ("",) * m.shape[1]:
+        table.add_column(c, justify="right")
+    for row in m:
+        table.add_row(*(fmt.format(v) for v in row))
+    return table
+
+
+@app.command()
+def register(
+    source: str = typer.Argument(..., metavar="SOURCE", help="PLY or PCD file, or BAG[:TOPIC] (its first "
+                                 "PointCloud2)"),
+    target: str = typer.Argument(..., metavar="TARGET", help="the same kinds"),
+    zlock: bool = typer.Option(False, "--zlock", help="robot scans on a flat floor, z up: x, y, yaw only"),
+    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: GICP correspondence "
+                                                 "distance (z-lock: its finest stage)"),
+    guess: str = typer.Option("0,0,0", "--guess", help="x,y,theta (m, rad): the source's pose in the "
+                              "target's frame to start from"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the result as JSON"),
+) -> None:
+    """Register SOURCE onto TARGET; print the transform (source -> target) and its covariance."""
+    with _handled():
+        from .clouds import load_cloud, register_clouds  # noqa: PLC0415
+
+        try:
+            start = [float(v) for v in guess.split(",")]
+        except ValueError:
+            start = []
+        if len(start) != 3 or not np.isfinite(start).all():
+            raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
+        reg = register_clouds(load_cloud(source), load_cloud(target), zlock=zlock, max_distance=max_distance,
+                              guess=start)
+        console.print(_matrix_table(f"{reg.method}: {source} in {target}'s frame", reg.transform))
+        console.print(_matrix_table("covariance (m, rad)", reg.covariance, reg.axes, "{:.3g}"))
+        console.print(f"fitness {reg.fitness:.3f}, inlier RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s",
+                      highlight=False)
+        if reg.rejected:
+            err_console.print(f"registration refused ({reg.rejected}): the guess is returned", highlight=False)
+        if json_out is not None:
+            _write_json(json_out, {"source": source, "target": target, "method": reg.method,
+                                   "transform": reg.transform.tolist(), "covariance": reg.covariance.tolist(),
+                                   "axes": list(reg.axes), "fitness": reg.fitness, "rmse": reg.rmse,
+                                   "seconds": reg.seconds, "rejected": reg.rejected})
 
 
 @app.command("eval")
@@ -577,6 +807,9 @@ def status(
                                                 "(default: tcp/127.0.0.1:7447)"),
     robot: Optional[str] = typer.Option(None, "--robot", help="only this robot"),
     timeout: float = typer.Option(5.0, "--timeout"),
+    user: Optional[str] = USER_OPT,
+    password_file: Optional[Path] = PASSWORD_OPT,
+    tls_ca: Optional[Path] = TLS_CA_OPT,
 ) -> None:
     """Query a running service's status."""
     with _handled():
@@ -584,9 +817,9 @@ def status(
         from proto.models import RobotStatus, ServiceStatus  # noqa: PLC0415
 
         from .replay import query_one  # noqa: PLC0415
-        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+        from .session import open_session  # noqa: PLC0415
 
-        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+        with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             if robot is not None:
                 robots = [query_one(session, keys.robot_status(robot), RobotStatus, timeout)]
                 head = ""
@@ -612,12 +845,15 @@ def map_save(
     connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
                                                 "(default: tcp/127.0.0.1:7447)"),
     timeout: float = typer.Option(60.0, "--timeout"),
+    user: Optional[str] = USER_OPT,
+    password_file: Optional[Path] = PASSWORD_OPT,
+    tls_ca: Optional[Path] = TLS_CA_OPT,
 ) -> None:
     """Write a robot's graph and keyframe scans to FILE, for `zenloc serve --map FILE`."""
     with _handled():
-        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+        from .session import open_session  # noqa: PLC0415
 
-        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+        with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             data = _fetch_map(session, robot, timeout)
         _write_map(path, robot, data)
 
@@ -682,6 +918,9 @@ def relocalize(
     sigma_theta: float = typer.Option(0.35, "--sigma-theta"),
     connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable)"),
     timeout: float = typer.Option(30.0, "--timeout"),
+    user: Optional[str] = USER_OPT,
+    password_file: Optional[Path] = PASSWORD_OPT,
+    tls_ca: Optional[Path] = TLS_CA_OPT,
 ) -> None:
     """Search the saved map for the robot's latest scan (the kidnapped robot)."""
     with _handled():
@@ -689,14 +928,14 @@ def relocalize(
         from proto.models import RelocalizeQuery, RelocalizeResult2D  # noqa: PLC0415
 
         from .replay import query_one  # noqa: PLC0415
-        from .session import DEFAULT_CONNECT, ZenohSettings, open_session  # noqa: PLC0415
+        from .session import open_session  # noqa: PLC0415
 
         try:
             q = RelocalizeQuery(x=x, y=y, theta=theta, sigma_xy=sigma_xy, sigma_theta=sigma_theta)
         except ValidationError as exc:
             raise BadInput(f"invalid option: {_first_problem(exc)}") from None
         sel = keys.relocalize(robot) + (f"?{q.to_parameters()}" if q.hint else "")
-        with open_session(ZenohSettings(connect=connect or DEFAULT_CONNECT)) as session:
+        with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             r = query_one(session, sel, RelocalizeResult2D, timeout)
         console.print_json(r.model_dump_json())
         if not r.success:

@@ -5,8 +5,18 @@
         ...
 
 Only the few knobs zenloc needs are modelled (mode, listen, connect,
-multicast scouting); anything else can come from a native zenoh JSON5 file
-(``config_file``) that the modelled fields are then applied on top of.
+multicast scouting, TLS, user/password login, access control); anything else can come
+from a native zenoh JSON5 file (``config_file``) that the modelled fields are then
+applied on top of.
+
+Securing a LAN deployment (see service/access.py for the rules)::
+
+    router:  ZenohSettings(mode="router", listen=["tls/0.0.0.0:7447"], users_file=USERS,
+                           tls=TlsSettings(certificate=CERT, private_key=KEY),
+                           access=AccessControl.from_users(USERS))
+    service: ZenohSettings(mode="client", connect=["tls/host:7447"], user="zenloc",
+                           password_file=PW, tls=TlsSettings(root_ca=CA))
+    robot:   the same with its own account
 """
 
 from __future__ import annotations
@@ -18,8 +28,9 @@ from pathlib import Path
 from typing import Iterator, Literal, Optional
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .access import AccessControl, acl_rules, read_users
 from .errors import DataError, ServiceUnavailable
 
 __all__ = [
@@ -27,6 +38,7 @@ __all__ = [
     "DEFAULT_SERVE_LISTEN",
     "DEFAULT_CONNECT",
     "ZenohSettings",
+    "TlsSettings",
     "make_config",
     "open_session",
     "free_port",
@@ -40,6 +52,22 @@ DEFAULT_SERVE_LISTEN = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
 DEFAULT_CONNECT = [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
 
 
+class TlsSettings(BaseModel):
+    """PEM files for ``tls/`` endpoints: listeners present a certificate, connectors check it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    root_ca: Optional[Path] = Field(None, description="CA certificate that signed the listener's certificate "
+                                                      "(the connecting side verifies against it)")
+    certificate: Optional[Path] = Field(None, description="this session's certificate for its tls/ listeners")
+    private_key: Optional[Path] = Field(None, description="the private key of ``certificate``")
+
+    @model_validator(mode="after")
+    def _pair(self) -> "TlsSettings":
+        if (self.certificate is None) != (self.private_key is None):
+            raise ValueError("a TLS certificate needs its private key and the other way round")
+        return self
+
+
 class ZenohSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -51,6 +79,16 @@ class ZenohSettings(BaseModel):
         "the endpoints it was given (and tests never see each other)")
     config_file: Optional[Path] = Field(
         None, description="native zenoh JSON5 config applied first; the fields above override it")
+    user: Optional[str] = Field(None, description="account to log in with (zenoh usrpwd authentication)")
+    password_file: Optional[Path] = Field(None, description="file holding that account's password (one line); "
+                                                            "never on a command line")
+    users_file: Optional[Path] = Field(
+        None, description="listening side: zenoh's user:password dictionary; sessions that do not log in "
+        "with one of its accounts are refused")
+    tls: Optional[TlsSettings] = None
+    access: Optional[AccessControl] = Field(
+        None, description="access-control rules this session enforces on the sessions connected to it "
+        "(needs users_file: the rules are per account)")
 
     @field_validator("listen", "connect")
     @classmethod
@@ -60,6 +98,36 @@ class ZenohSettings(BaseModel):
             if not sep or not proto or not rest or any(c.isspace() for c in e):
                 raise ValueError(f"endpoint {e!r} must look like <proto>/<address>, e.g. tcp/127.0.0.1:7447")
         return v
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "ZenohSettings":
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("user and password_file go together")
+        if self.access is not None and self.users_file is None:
+            raise ValueError("access control needs users_file (its rules are per account)")
+        if any(e.startswith("tls/") for e in self.listen) and (self.tls is None or self.tls.certificate is None):
+            raise ValueError("a tls/ listen endpoint needs tls.certificate and tls.private_key")
+        if any(e.startswith("tls/") for e in self.connect) and (self.tls is None or self.tls.root_ca is None):
+            raise ValueError("a tls/ connect endpoint needs tls.root_ca (the CA that signed the router's "
+                             "certificate)")
+        return self
+
+
+def _existing(path: Path, what: str) -> str:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} not found: {path}")
+    return str(path.resolve())
+
+
+def _password(path: Path) -> str:
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as exc:
+        raise DataError(f"cannot read password file {path}: {exc}") from None
+    if not lines or not lines[0]:
+        raise DataError(f"password file {path} is empty")
+    return lines[0]
 
 
 def make_config(settings: ZenohSettings) -> zenoh.Config:
@@ -78,6 +146,23 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    if settings.user is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(settings.password_file)))
+    if settings.users_file is not None:
+        read_users(settings.users_file)  # a malformed file is refused here, with its line
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
+                          json.dumps(_existing(settings.users_file, "users file")))
+    tls = settings.tls
+    if tls is not None:
+        link = "transport/link/tls"
+        if tls.root_ca is not None:
+            conf.insert_json5(f"{link}/root_ca_certificate", json.dumps(_existing(tls.root_ca, "TLS CA certificate")))
+        if tls.certificate is not None:
+            conf.insert_json5(f"{link}/listen_certificate", json.dumps(_existing(tls.certificate, "TLS certificate")))
+            conf.insert_json5(f"{link}/listen_private_key", json.dumps(_existing(tls.private_key, "TLS key")))
+    if settings.access is not None:
+        conf.insert_json5("access_control", json.dumps(acl_rules(settings.access)))
     return conf
 
 

@@ -1,0 +1,131 @@
+"""Who may say what on the LAN: zenoh user/password accounts and access-control rules.
+
+A deployment has one account for the service and one per robot, in zenoh's own
+``user:password`` dictionary file. The router (or a service that robots reach directly)
+logs every session in against that file and enforces rules generated from it, so that
+robot ``r`` can only
+
+* publish its inputs:          ``zenloc/r/odom``, ``zenloc/r/scan/<sensor>``
+* subscribe to and query its own outputs: ``zenloc/r/**`` and ``zenloc/status``
+
+while the service account may do anything under ``zenloc/**``. Anything else is denied,
+and zenoh drops a denied message at the router, before it reaches the service: a robot
+cannot write into another robot's keys, spoof the service's outputs, or read another
+robot's poses. The robot names are the account names, so they obey proto.names (no
+wildcard, separator or selector character can become part of a key).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from proto import keys
+from proto.errors import InvalidName
+from proto.names import validate_name
+
+from .errors import BadInput, DataError
+
+__all__ = ["AccessControl", "read_users", "acl_rules"]
+
+# every message type zenoh's access control knows
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+_MAX_USERS = 4096
+
+
+class AccessControl(BaseModel):
+    """The rules a router or listening service enforces: one service account, robot accounts."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    service_user: str = Field("zenloc", description="the account the zenloc service logs in with")
+    robots: list[str] = Field(default_factory=list, description="robot accounts; each may only publish "
+                                                                "under zenloc/<its name>/")
+
+    @field_validator("service_user")
+    @classmethod
+    def _service_name(cls, v: str) -> str:
+        return _name(v, "service user")
+
+    @field_validator("robots")
+    @classmethod
+    def _robot_names(cls, v: list[str]) -> list[str]:
+        for name in v:
+            _name(name, "robot")
+        if len(set(v)) != len(v):
+            raise ValueError("robot names repeat")
+        return v
+
+    @classmethod
+    def from_users(cls, users_file: Path, service_user: str = "zenloc") -> "AccessControl":
+        """Every account in ``users_file`` but the service's is a robot of the same name."""
+        users = read_users(users_file)
+        if service_user not in users:
+            raise BadInput(f"the service account {service_user!r} is not in {users_file}")
+        return cls(service_user=service_user, robots=sorted(u for u in users if u != service_user))
+
+
+def _name(v: str, what: str) -> str:
+    try:
+        return validate_name(v, what)
+    except InvalidName as exc:
+        raise ValueError(str(exc)) from None
+
+
+def read_users(path: Path) -> dict[str, str]:
+    """zenoh's usrpwd dictionary: one ``user:password`` per line, validated.
+
+    Names must be key-safe (they become robots' key prefixes), passwords non-empty."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DataError(f"cannot read users file {path}: {exc}") from None
+    users: dict[str, str] = {}
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not password:
+            raise BadInput(f"{path}:{n}: expected 'user:password'")
+        try:
+            validate_name(user, "user")
+        except InvalidName as exc:
+            raise BadInput(f"{path}:{n}: {exc}") from None
+        if user in users:
+            raise BadInput(f"{path}:{n}: user {user!r} appears twice")
+        users[user] = password
+    if not users:
+        raise BadInput(f"users file {path} has no accounts")
+    if len(users) > _MAX_USERS:
+        raise BadInput(f"users file {path} has {len(users)} accounts (max {_MAX_USERS})")
+    return users
+
+
+def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[str]) -> dict:
+    return {"id": rule_id, "messages": messages, "flows": flows, "permission": "allow", "key_exprs": key_exprs}
+
+
+def acl_rules(access: AccessControl) -> dict:
+    """zenoh's ``access_control`` section for ``access`` (deny by default)."""
+    p = keys.PREFIX
+    rules = [
+        _rule("service", _ALL_MESSAGES, ["ingress", "egress"], [f"{p}/**"]),
+        # robots learn which subscribers and queryables exist (so a publisher sees that the
+        # service is listening); declarations carry no data
+        _rule("robot-sees-declarations", ["declare_subscriber", "declare_queryable"], ["egress"], [f"{p}/**"]),
+    ]
+    subjects = [{"id": "service", "usernames": [access.service_user]}]
+    policies = [{"rules": ["service"], "subjects": ["service"]}]
+    for r in access.robots:
+        rules += [
+            _rule(f"{r}-inputs", ["put"], ["ingress"], [keys.odom(r), f"{p}/{r}/scan/*"]),
+            _rule(f"{r}-asks", ["declare_subscriber", "query"], ["ingress"], [f"{p}/{r}/**", keys.status()]),
+            _rule(f"{r}-answers", ["put", "reply"], ["egress"], [f"{p}/{r}/**", keys.status()]),
+        ]
+        subjects.append({"id": f"robot-{r}", "usernames": [r]})
+        policies.append({"rules": [f"{r}-inputs", f"{r}-asks", f"{r}-answers", "robot-sees-declarations"],
+                         "subjects": [f"robot-{r}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}

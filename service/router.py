@@ -1,0 +1,51 @@
+"""``zenloc router``: the LAN's zenoh router, with the deployment's logins and rules.
+
+    robots (clients) ──┐
+                       ├─► router: usrpwd login, TLS, access control ◄── service (client)
+    robots (clients) ──┘
+
+zenoh's own ``zenohd`` does the same job from a JSON5 file (docker/zenohd.json5); this
+command builds that configuration from the users file, so the rules always match the
+accounts (service/access.py), and needs nothing beyond the Python package.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+from typing import Optional
+
+from .access import AccessControl
+from .session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
+
+__all__ = ["router_settings", "run_router"]
+
+log = logging.getLogger("zenloc.router")
+
+
+def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Path] = None,
+                    service_user: str = "zenloc", tls: Optional[TlsSettings] = None,
+                    config_file: Optional[Path] = None) -> ZenohSettings:
+    """Router settings; with ``users_file`` every session must log in and robots are confined."""
+    access = AccessControl.from_users(users_file, service_user) if users_file is not None else None
+    return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
+                         tls=tls, access=access, config_file=config_file)
+
+
+def run_router(settings: ZenohSettings, stop: threading.Event,
+               ready: Optional[threading.Event] = None) -> None:
+    """Route until ``stop`` is set."""
+    with open_session(settings):
+        access = settings.access
+        if access is None:
+            log.warning("router on %s WITHOUT login or access control: any session may publish anything",
+                        ", ".join(settings.listen))
+        else:
+            log.info("router on %s: service account %r, %d robot accounts (%s), each confined to "
+                     "zenloc/<robot>/", ", ".join(settings.listen), access.service_user, len(access.robots),
+                     ", ".join(access.robots) or "none")
+        if ready is not None:
+            ready.set()
+        stop.wait()
+    log.info("router stopped")

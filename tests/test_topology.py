@@ -1,0 +1,159 @@
+"""The LAN deployment without Docker: ``zenloc router`` (TLS, logins, access control), the
+service connecting to it as a client, two robots connecting as clients and replaying
+real logs - each a process of its own, started with the real command line."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from proto import keys, wire
+from proto.models import Odometry2D, PoseEstimate2D, RobotStatus, ServiceStatus
+from service.certs import make_certificates
+from service.errors import ServiceUnavailable
+from service.replay import query_one, wait_for_service
+from service.session import TlsSettings, ZenohSettings, free_port, open_session
+from tests.test_service_support import Collector, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+ACCOUNTS = {"zenloc": "service-secret", "r1": "r1-secret", "r2": "r2-secret", "r3": "r3-secret"}
+
+
+def _zenloc(*args: str, log: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "service", *args], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env=env, cwd=Path(__file__).resolve().parents[1])
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def lan(tmp_path_factory):
+    """router + service processes; yields what a client needs to connect."""
+    d = tmp_path_factory.mktemp("lan")
+    (d / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in ACCOUNTS.items()))
+    for u, p in ACCOUNTS.items():
+        (d / f"{u}.pw").write_text(p + "\n")
+    certs = make_certificates(d / "certs", ["localhost", "127.0.0.1"])
+    endpoint = f"tls/localhost:{free_port()}"
+    with contextlib.ExitStack() as stack:
+        router = _zenloc("router", "--listen", endpoint, "--users", str(d / "users.txt"),
+                         "--tls-cert", str(certs.certificate), "--tls-key", str(certs.private_key),
+                         log=d / "router.log")
+        stack.callback(_stop, router)
+        service = None
+
+        def login(user: str | None, ca: Path | None = certs.ca) -> ZenohSettings:
+            return ZenohSettings(mode="client", connect=[endpoint], user=user,
+                                 password_file=None if user is None else d / f"{user}.pw",
+                                 tls=TlsSettings(root_ca=ca) if ca else None)
+
+        # the router needs a moment (imports): until a login works
+        assert wait_until(lambda: _can_open(login("zenloc")), 30), (d / "router.log").read_text()
+        service = _zenloc("serve", "--mode", "client", "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
+                          "--user", "zenloc", "--password-file", str(d / "zenloc.pw"), "--tls-ca", str(certs.ca),
+                          "--log-level", "INFO", log=d / "service.log")
+        stack.callback(_stop, service)
+        with open_session(login("zenloc")) as admin:
+            wait_for_service(admin, 60)
+        yield {"dir": d, "endpoint": endpoint, "ca": certs.ca, "login": login, "router": router, "service": service}
+
+
+def _can_open(settings: ZenohSettings) -> bool:
+    try:
+        with open_session(settings):
+            return True
+    except ServiceUnavailable:
+        return False
+
+
+def _replay(lan, robot: str, log_name: str, seconds: float) -> subprocess.Popen:
+    d = lan["dir"]
+    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen" / log_name
+    return _zenloc("replay", str(data), "--robot", robot, "--seconds", str(seconds), "--mode", "client",
+                   "--connect", lan["endpoint"], "--user", robot, "--password-file", str(d / f"{robot}.pw"),
+                   "--tls-ca", str(lan["ca"]), "--no-progress", "--json", str(d / f"{robot}.json"),
+                   log=d / f"{robot}.log")
+
+
+@pytest.mark.realdata
+def test_two_robots_through_the_router_with_tls_and_logins(lan, data_dir):
+    r1 = _replay(lan, "r1", "intel.clf.bz2", 40)
+    r2 = _replay(lan, "r2", "fr079.clf.bz2", 40)
+    for name, proc in (("r1", r1), ("r2", r2)):
+        assert proc.wait(180) == 0, (lan["dir"] / f"{name}.log").read_text()
+    for name in ("r1", "r2"):
+        fig = json.loads((lan["dir"] / f"{name}.json").read_text())
+        assert fig["scans_sent"] == fig["scans_acked"] == fig["scans_total"] > 50, fig
+        assert fig["scans_refused"] == 0 and fig["errors"] == {}, fig
+    # each robot reads its own pose through the router
+    with open_session(lan["login"]("r1")) as r1s:
+        pose = query_one(r1s, keys.pose("r1"), PoseEstimate2D, 10)
+        assert pose.frame_id == "map" and pose.source == "fused"
+        st = query_one(r1s, keys.robot_status("r1"), RobotStatus, 10)
+        assert st.scans_processed == json.loads((lan["dir"] / "r1.json").read_text())["scans_acked"]
+
+
+def test_no_login_no_connection(lan):
+    assert not _can_open(lan["login"](None))  # no account
+    bad = lan["dir"] / "wrong.pw"
+    bad.write_text("guess\n")
+    assert not _can_open(ZenohSettings(mode="client", connect=[lan["endpoint"]], user="r1", password_file=bad,
+                                       tls=TlsSettings(root_ca=lan["ca"])))
+    # the right account but plain TCP to a TLS port, or TLS without the CA
+    assert not _can_open(ZenohSettings(mode="client", connect=[lan["endpoint"].replace("tls/localhost", "tcp/127.0.0.1")],
+                                       user="r1", password_file=lan["dir"] / "r1.pw"))
+    other = make_certificates(lan["dir"] / "other-ca", ["localhost"])
+    assert not _can_open(lan["login"]("r1", ca=other.ca))
+    assert _can_open(lan["login"]("r1"))
+
+
+def test_a_robot_cannot_publish_into_another_robots_keys(lan):
+    login = lan["login"]
+    with open_session(login("zenloc")) as admin, open_session(login("r1")) as r1, open_session(login("r3")) as r3:
+        wait_for_service(r1, 30)
+        spoofed = Collector(admin, keys.pose("r3"))
+        stamp = 2_000_000_000.0
+        odom = wire.encode(Odometry2D(stamp=stamp, x=1.0, y=2.0, theta=0.0))
+        # r1 writes as r3, as a new robot, and fakes r3's pose output: the router drops all three
+        r1.put(keys.odom("r3"), odom)
+        r1.put(keys.odom("intruder"), odom)
+        r1.put(keys.pose("r3"), b"spoofed")
+        # r3 itself may (control: the same message through the same router arrives)
+        r3.put(keys.odom("r3"), odom)
+        assert wait_until(lambda: _odom_received(admin, "r3") >= 1, 10)
+        time.sleep(0.5)  # r1's messages went first; give them every chance to arrive
+        st = query_one(admin, keys.status(), ServiceStatus, 10)
+        names = {r.name: r for r in st.robots}
+        assert "intruder" not in names
+        assert names["r3"].odom_received == 1
+        assert not any(item == b"spoofed" for item in spoofed.snapshot())
+        spoofed.close()
+        # nor read another robot's outputs: the query reaches no queryable
+        with pytest.raises(ServiceUnavailable):
+            query_one(r1, keys.pose("r3"), PoseEstimate2D, 2)
+        assert query_one(r3, keys.pose("r3"), PoseEstimate2D, 10).x == pytest.approx(1.0)
+
+
+def _odom_received(session, robot: str) -> int:
+    try:
+        return query_one(session, keys.robot_status(robot), RobotStatus, 2).odom_received
+    except Exception:
+        return 0
