@@ -40,6 +40,8 @@ __all__ = [
     "ZenohSettings",
     "TlsSettings",
     "make_config",
+    "config_entries",
+    "config_document",
     "open_session",
     "free_port",
     "loopback_pair",
@@ -130,6 +132,46 @@ def _password(path: Path) -> str:
     return lines[0]
 
 
+def config_entries(settings: ZenohSettings) -> dict[str, object]:
+    """What ``settings`` sets in zenoh's configuration, as {path: value} (files checked and
+    read: a password goes in as its text, a users file must parse)."""
+    out: dict[str, object] = {
+        "mode": settings.mode,
+        "listen/endpoints": list(settings.listen),
+        "connect/endpoints": list(settings.connect),
+        "scouting/multicast/enabled": settings.multicast_scouting,
+    }
+    if settings.user is not None:
+        out["transport/auth/usrpwd/user"] = settings.user
+        out["transport/auth/usrpwd/password"] = _password(settings.password_file)
+    if settings.users_file is not None:
+        read_users(settings.users_file)  # a malformed file is refused here, with its line
+        out["transport/auth/usrpwd/dictionary_file"] = _existing(settings.users_file, "users file")
+    tls = settings.tls
+    if tls is not None:
+        link = "transport/link/tls"
+        if tls.root_ca is not None:
+            out[f"{link}/root_ca_certificate"] = _existing(tls.root_ca, "TLS CA certificate")
+        if tls.certificate is not None:
+            out[f"{link}/listen_certificate"] = _existing(tls.certificate, "TLS certificate")
+            out[f"{link}/listen_private_key"] = _existing(tls.private_key, "TLS key")
+    if settings.access is not None:
+        out["access_control"] = acl_rules(settings.access)
+    return out
+
+
+def config_document(settings: ZenohSettings) -> dict:
+    """``config_entries`` as one nested document: a config file for zenoh's own ``zenohd``."""
+    doc: dict = {}
+    for path, value in config_entries(settings).items():
+        *parents, leaf = path.split("/")
+        node = doc
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return doc
+
+
 def make_config(settings: ZenohSettings) -> zenoh.Config:
     """A ``zenoh.Config`` for ``settings`` (the optional native file first, then our fields)."""
     if settings.config_file is not None:
@@ -142,27 +184,8 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
             raise DataError(f"cannot read zenoh config {path}: {exc}") from None
     else:
         conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(settings.mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
-    if settings.user is not None:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(settings.password_file)))
-    if settings.users_file is not None:
-        read_users(settings.users_file)  # a malformed file is refused here, with its line
-        conf.insert_json5("transport/auth/usrpwd/dictionary_file",
-                          json.dumps(_existing(settings.users_file, "users file")))
-    tls = settings.tls
-    if tls is not None:
-        link = "transport/link/tls"
-        if tls.root_ca is not None:
-            conf.insert_json5(f"{link}/root_ca_certificate", json.dumps(_existing(tls.root_ca, "TLS CA certificate")))
-        if tls.certificate is not None:
-            conf.insert_json5(f"{link}/listen_certificate", json.dumps(_existing(tls.certificate, "TLS certificate")))
-            conf.insert_json5(f"{link}/listen_private_key", json.dumps(_existing(tls.private_key, "TLS key")))
-    if settings.access is not None:
-        conf.insert_json5("access_control", json.dumps(acl_rules(settings.access)))
+    for key, value in config_entries(settings).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 

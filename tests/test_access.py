@@ -125,3 +125,20 @@ def test_cli_refuses_bad_accounts_and_mismatched_robot(tmp_path, data_dir):
     r = runner.invoke(app, ["replay", str(data_dir / "carmen" / "intel.clf.bz2"), "--seconds", "1", "--robot", "r2",
                             "--user", "r1", "--password-file", str(pw)])
     assert r.exit_code == 2 and "--robot r1" in r.output
+
+
+def test_zenohd_config_is_the_same_configuration(tmp_path):
+    """`zenloc router --print-config` for zenoh's own zenohd: read back by zenoh, it sets what
+    the router command sets."""
+    import zenoh
+
+    users = _users(tmp_path, "zenloc:s\nr1:p\n")
+    r = CliRunner().invoke(app, ["router", "--users", str(users), "--listen", "tcp/0.0.0.0:7999", "--print-config"])
+    assert r.exit_code == 0, r.output
+    (tmp_path / "zenohd.json5").write_text(r.stdout)
+    conf = zenoh.Config.from_file(str(tmp_path / "zenohd.json5"))
+    expected = make_config(ZenohSettings(mode="router", listen=["tcp/0.0.0.0:7999"], users_file=users,
+                                         access=AccessControl.from_users(users)))
+    for key in ("mode", "listen/endpoints", "transport/auth/usrpwd/dictionary_file", "access_control"):
+        assert _get(conf, key) == _get(expected, key), key
+    assert _get(conf, "access_control/rules")[2]["key_exprs"] == ["zenloc/r1/odom", "zenloc/r1/scan/*"]
