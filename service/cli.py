@@ -772,7 +772,8 @@ def register(
         reg = register_clouds(load_cloud(source), load_cloud(target), zlock=zlock, max_distance=max_distance,
                               guess=start)
         console.print(_matrix_table(f"{reg.method}: {source} in {target}'s frame", reg.transform))
-        console.print(_matrix_table("covariance (m, rad)", reg.covariance, reg.axes, "{:.3g}"))
+        console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
+                                    "{:.3g}"))
         console.print(f"fitness {reg.fitness:.3f}, inlier RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s",
                       highlight=False)
         if reg.rejected:
@@ -781,7 +782,8 @@ def register(
             _write_json(json_out, {"source": source, "target": target, "method": reg.method,
                                    "transform": reg.transform.tolist(), "covariance": reg.covariance.tolist(),
                                    "axes": list(reg.axes), "fitness": reg.fitness, "rmse": reg.rmse,
-                                   "seconds": reg.seconds, "rejected": reg.rejected})
+                                   "covariance_model": reg.covariance_model, "seconds": reg.seconds,
+                                   "rejected": reg.rejected})
 
 
 @app.command("eval")
