@@ -1,6 +1,8 @@
 """Pose graphs from g2o / TORO files: a typed, numpy-backed structure, its GTSAM factor
 graph, and the SE-Sync objective (Rosen et al., IJRR 2019) to compare with published optima.
 
+``write_g2o`` writes the same structure back (g2o's own tags).
+
 Supported lines: VERTEX_SE2 / EDGE_SE2 and VERTEX2 / EDGE2 (TORO) in 2D, VERTEX_SE3:QUAT /
 EDGE_SE3:QUAT in 3D; anything else (FIX, EQUIV, landmarks) is ignored. Information matrices
 are kept as written, in the file's tangent order (translation block first).
@@ -293,6 +295,39 @@ def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None) -> tuple[np
                 R[b] = R[a] @ Rm.T
                 t[b] = t[a] - R[b] @ tm
     return R, t
+
+
+# ---------------------------------------------------------------- writing
+
+def write_g2o(path: str | Path, g: PoseGraphData, precision: int = 15) -> None:
+    """Write ``g`` as a g2o file: VERTEX_SE2 / EDGE_SE2 (2D) or VERTEX_SE3:QUAT / EDGE_SE3:QUAT
+    (3D), each edge with the upper triangle of its information matrix (file order, translation
+    first, as read_g2o keeps it). Every vertex is written (an odometry-chain initial estimate
+    too). 15 significant digits give back the numbers of a file written with up to 15."""
+    num = f" %.{precision}g"
+    ids = g.ids.astype(float)
+    if g.dim == 2:
+        vtag, etag, triu = "VERTEX_SE2", "EDGE_SE2", _TRIU_G2O_SE2
+        vert = np.column_stack([ids, g.translations, yaw(g.rotations)])
+        meas = np.column_stack([g.rel_translations, yaw(g.rel_rotations)])
+    else:
+        vtag, etag, triu = "VERTEX_SE3:QUAT", "EDGE_SE3:QUAT", _TRIU_SE3
+        q = rot_to_quat(g.rotations)[:, [1, 2, 3, 0]]          # g2o: qx qy qz qw
+        vert = np.column_stack([ids, g.translations, q])
+        meas = np.column_stack([g.rel_translations, rot_to_quat(g.rel_rotations)[:, [1, 2, 3, 0]]])
+    rows, cols = np.array(triu).T
+    edges = np.column_stack([g.ids[g.i].astype(float), g.ids[g.j].astype(float), meas,
+                             g.information[:, rows, cols]])
+    with open(path, "w") as f:
+        _write_rows(f, vtag + " %d" + num * (vert.shape[1] - 1) + "\n", vert)
+        _write_rows(f, etag + " %d %d" + num * (edges.shape[1] - 2) + "\n", edges)
+
+
+def _write_rows(f, row_format: str, table: np.ndarray, chunk: int = 20000) -> None:
+    # one %-format of a block of rows at a time: C-level formatting, no Python loop per line
+    for start in range(0, len(table), chunk):
+        block = table[start:start + chunk]
+        f.write((row_format * len(block)) % tuple(block.ravel().tolist()))
 
 
 # ---------------------------------------------------------------- gtsam

@@ -8,6 +8,9 @@
     zenloc eval    TRAJ.tum --relations FILE
     zenloc status  [--connect EP] [--robot NAME]
     zenloc map save ROBOT FILE [--connect EP]      zenloc map info FILE
+    zenloc map export FILE.zlmap [--png OUT.png] [--g2o OUT.g2o] [--tum OUT.tum] [--kitti OUT.kitti]
+    zenloc graph optimize IN.g2o OUT.g2o [--robust]
+    zenloc plot TRAJ [--reference REF.tum] [--map MAP.png|FILE.zlmap] [--out plot.png]
     zenloc relocalize ROBOT [--x X --y Y --theta T] [--connect EP]
     zenloc convert LOG OUT                        a CARMEN log as a ROS 2 bag (OUT.bag: ROS 1)
     zenloc register SOURCE TARGET [--zlock] [--max-distance M] [--json FILE]
@@ -168,26 +171,48 @@ def _read_relations(path: Path) -> np.ndarray:
         raise DataError(f"cannot read relations {path}: {exc}") from None
 
 
-def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    from .metrics import read_tum  # noqa: PLC0415
+def _read_trajectory(path: Path, fmt: Optional[str] = None, what: str = "trajectory") -> tuple[np.ndarray, np.ndarray]:
+    """(stamps, poses) of a TUM or KITTI file (service/trajectory_io.py; KITTI rows are numbered)."""
+    from .trajectory_io import format_of, read_trajectory  # noqa: PLC0415
 
-    _need_file(path, "trajectory")
+    _need_file(path, what)
     try:
-        stamps, poses = read_tum(path)
+        fmt = format_of(path, fmt)
+    except ValueError as exc:
+        raise BadInput(f"--format: {exc}") from None
+    try:
+        stamps, poses = read_trajectory(path, fmt)
     except (OSError, ValueError) as exc:
-        raise DataError(f"cannot read TUM trajectory {path}: {exc}") from None
+        raise DataError(f"cannot read {fmt.upper()} {what} {path}: {exc}") from None
     if not len(stamps):
-        raise DataError(f"trajectory {path} is empty")
+        raise DataError(f"{what} {path} is empty")
     return stamps, poses
 
 
-def _write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
-    from .metrics import write_tum  # noqa: PLC0415
+def _write_trajectory(path: Path, stamps: np.ndarray, poses: np.ndarray, fmt: Optional[str] = None) -> None:
+    from .trajectory_io import write_trajectory  # noqa: PLC0415
 
     try:
-        write_tum(path, stamps, poses)
+        write_trajectory(path, stamps, poses, fmt)
     except OSError as exc:
         raise DataError(f"cannot write {path}: {exc}") from None
+
+
+def _trajectory_format(path: Optional[Path], fmt: Optional[str]) -> Optional[str]:
+    """The format --trajectory-out gets, checked before any work; None without the file."""
+    from .trajectory_io import format_of  # noqa: PLC0415
+
+    if path is None:
+        if fmt is not None:
+            raise BadInput("--format needs --trajectory-out")
+        return None
+    try:
+        return format_of(path, fmt)
+    except ValueError as exc:
+        raise BadInput(f"--format: {exc}") from None
+
+
+TRAJECTORY_FORMAT_HELP = "trajectory file format: tum or kitti (default: from the extension, .kitti: KITTI, else TUM)"
 
 
 def relations_within(relations: np.ndarray, stamps: np.ndarray) -> np.ndarray:
@@ -226,7 +251,8 @@ def _metric_dict(e) -> dict:
 
 
 @contextlib.contextmanager
-def _progress(total: int, label: str, enabled: bool = True) -> Iterator[Callable[[int, int], None]]:
+def _progress(total: int, label: str, enabled: bool = True,
+              unit: str = "scans acked") -> Iterator[Callable[[int, int], None]]:
     if not enabled:
         yield lambda done, total: None
         return
@@ -234,12 +260,12 @@ def _progress(total: int, label: str, enabled: bool = True) -> Iterator[Callable
         BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn)
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("scans acked"), TimeElapsedColumn(), TimeRemainingColumn(),
+                  TextColumn(unit), TimeElapsedColumn(), TimeRemainingColumn(),
                   console=err_console, transient=False) as bar:
         task = bar.add_task(label, total=total)
 
-        def update(done: int, _total: int) -> None:
-            bar.update(task, completed=done)
+        def update(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
 
         yield update
 
@@ -300,9 +326,9 @@ def _print_replay_summary(result, figures: dict) -> None:
 
 
 def _report(result, log_path: Path, relations: Optional[np.ndarray], figures: dict,
-            trajectory_out: Optional[Path], partial: bool) -> None:
+            trajectory_out: Optional[Path], partial: bool, trajectory_format: Optional[str] = None) -> None:
     if trajectory_out is not None:
-        _write_tum(trajectory_out, result.stamps, result.poses)
+        _write_trajectory(trajectory_out, result.stamps, result.poses, trajectory_format)
         figures["trajectory_out"] = str(trajectory_out)
     if relations is not None:
         if not len(result.stamps):
@@ -621,7 +647,9 @@ def replay(
     mode: str = typer.Option("peer", "--mode", help="zenoh mode of this session: peer or client"),
     realtime: bool = typer.Option(False, "--realtime", help="pace by the log's stamps"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="replay only the first N s of the log"),
-    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM)"),
+    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM "
+                                                  "or KITTI, see --format)"),
+    trajectory_format: Optional[str] = typer.Option(None, "--format", help=TRAJECTORY_FORMAT_HELP),
     relations: Optional[Path] = typer.Option(None, "--relations", help="ground-truth relations to evaluate on"),
     window: int = typer.Option(8, "--window", min=1, help="scans in flight before waiting for acks"),
     timeout: float = typer.Option(30.0, "--timeout", help="seconds to wait for an ack or the service"),
@@ -637,6 +665,7 @@ def replay(
     """Replay a CARMEN log or a ROS bag to a running service; print and save the result."""
     with _handled():
         _setup_logging(log_level)
+        trajectory_format = _trajectory_format(trajectory_out, trajectory_format)
         from .session import open_session  # noqa: PLC0415
 
         data = _read_input(log_path, seconds, scan_topic, odom_topic)
@@ -650,7 +679,8 @@ def replay(
             result = _replay_any(session, name, data, realtime=realtime, window=window, timeout=timeout,
                                  connect_timeout=min(timeout, 10.0), progress=update)
         figures = _figures(result, log_path, seconds)
-        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
+        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None,
+                trajectory_format=trajectory_format)
         if json_out is not None:
             _write_json(json_out, figures)
 
@@ -659,7 +689,9 @@ def replay(
 def run(
     log_path: Path = typer.Argument(..., metavar="LOG", help=LOG_HELP),
     relations: Optional[Path] = typer.Option(None, "--relations", help="ground-truth relations to evaluate on"),
-    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM)"),
+    trajectory_out: Optional[Path] = typer.Option(None, "--trajectory-out", help="write the trajectory (TUM "
+                                                  "or KITTI, see --format)"),
+    trajectory_format: Optional[str] = typer.Option(None, "--format", help=TRAJECTORY_FORMAT_HELP),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="only the first N s of the log"),
     realtime: bool = typer.Option(False, "--realtime", help="pace by the log's stamps"),
     probe_latency: bool = typer.Option(False, "--probe-latency", help="query the pose every 20 ms meanwhile"),
@@ -679,6 +711,7 @@ def run(
     """Service and replay (a CARMEN log or a ROS bag) in one process, over two zenoh sessions on loopback."""
     with _handled():
         _setup_logging(log_level)
+        trajectory_format = _trajectory_format(trajectory_out, trajectory_format)
         from .server import ZenlocService  # noqa: PLC0415
         from .session import loopback_pair, open_session  # noqa: PLC0415
 
@@ -705,7 +738,8 @@ def run(
                                     "pending": status.loop_closures_pending,
                                     "precision": status.loop_precision}
         _peak_rss(figures)
-        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None)
+        _report(result, log_path, rel, figures, trajectory_out, partial=seconds is not None,
+                trajectory_format=trajectory_format)
         precision = "-" if status.loop_precision is None else f"{100 * status.loop_precision:.1f} %"
         console.print(f"{status.keyframes} keyframes, loop closures {status.loop_closures_accepted} accepted / "
                       f"{status.loop_closures_rejected} rejected, precision {precision} (held by the final "
@@ -795,7 +829,7 @@ def eval_cmd(
 ) -> None:
     """Relation error of any TUM trajectory."""
     with _handled():
-        stamps, poses = _read_tum(trajectory)
+        stamps, poses = _read_trajectory(trajectory, "tum")
         rel = _read_relations(relations)
         if within_span:
             rel = relations_within(rel, stamps)
@@ -942,6 +976,12 @@ def relocalize(
         console.print_json(r.model_dump_json())
         if not r.success:
             raise typer.Exit(4)
+
+
+# map export, graph optimize, plot: service/export_cli.py
+from .export_cli import register as _register_outputs  # noqa: E402
+
+_register_outputs(app, map_app)
 
 
 def main() -> None:  # pragma: no cover - console entry point alternative

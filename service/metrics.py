@@ -1,4 +1,4 @@
-"""The relation metric of Kümmerle et al. (2009), and TUM trajectory files.
+"""The relation metric of Kümmerle et al. (2009). (TUM/KITTI files: service/trajectory_io.py.)
 
 For every ground-truth relation (t1, t2, dx, dy, dyaw) the estimated relative
 pose between the scans at t1 and t2 is compared with it; the absolute
@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .trajectory_io import read_tum, write_tum  # noqa: F401  (their old home)
 
 
 class MissingPoseError(KeyError):
@@ -72,24 +74,3 @@ def relation_error(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray,
     rot_deg = np.degrees(rot)
     return RelationError(len(relations), float(trans.mean()), float(trans.std()),
                          float(rot_deg.mean()), float(rot_deg.std()), trans, rot_deg)
-
-
-def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
-    """TUM format: t x y z qx qy qz qw, one row per pose (planar: z = 0)."""
-    poses = np.asarray(poses, dtype=float)
-    half = poses[:, 2] / 2.0
-    n = len(poses)
-    table = np.column_stack([np.asarray(stamps, dtype=float), poses[:, 0], poses[:, 1], np.zeros(n),
-                             np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)])
-    np.savetxt(path, table, fmt=["%.6f"] + ["%.9f"] * 7,
-               header="timestamp x y z qx qy qz qw", comments="# ")
-
-
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Stamps and planar poses (x, y, yaw) from a TUM file."""
-    data = np.loadtxt(path, comments="#", ndmin=2)
-    if data.shape[1] != 8:
-        raise ValueError(f"{path}: TUM rows need 8 columns, got {data.shape[1]}")
-    qx, qy, qz, qw = data[:, 4], data[:, 5], data[:, 6], data[:, 7]
-    yaw = np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
-    return data[:, 0], np.column_stack([data[:, 1], data[:, 2], yaw])
