@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from proto.models import LaserScan2D, Odometry2D
-from service.carmen import ScanRecord, read_carmen
+from service.carmen import CarmenLog, ScanRecord, read_carmen
 from service.cli import app
 from service.errors import BadInput, DataError
 from service.metrics import read_tum
-from service.replay import _odometry, _scan, query_trajectory
+from service.replay import _odometry, _scan, query_trajectory, replay_carmen
 from service.rosbag import (_Writer, cloud_points, read_bag, read_bag_clouds, write_cloud_bag, write_ros1_bag,
                             write_ros2_bag)
 from service.server import ZenlocService
@@ -28,6 +27,18 @@ FLOAT32_ANGLE = 1e-7  # LaserScan's angles are float32 in ROS: |rounding| < 5e-8
 
 def invoke(*args):
     return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def intel120(data_dir) -> CarmenLog:
+    return read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=120)
+
+
+def head(log: CarmenLog, seconds: float) -> CarmenLog:
+    """The log's first seconds, cut as read_carmen(max_seconds=...) cuts (at the first record beyond)."""
+    t0 = min(r.stamp for r in log.records)
+    beyond = [i for i, r in enumerate(log.records) if r.stamp - t0 > seconds]
+    return CarmenLog(log.path, log.records[: beyond[0] if beyond else None], log.repaired_stamps, log.odom_from_laser)
 
 
 def carmen_stream(log) -> list:
@@ -69,10 +80,8 @@ def heading_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 @pytest.mark.integration
 @pytest.mark.realdata
 @pytest.mark.timeout(300)
-def test_zenloc_replay_of_a_ros2_bag_gives_the_carmen_trajectory(data_dir, tmp_path):
-    log_path = data_dir / "carmen" / "intel.clf.bz2"
-    seconds = 120
-    log = read_carmen(log_path, max_seconds=seconds)
+def test_zenloc_replay_of_a_ros2_bag_gives_the_carmen_trajectory(intel120, tmp_path):
+    log = intel120
     bag_dir = write_ros2_bag(tmp_path / "intel_ros2", log)
     bag = read_bag(bag_dir)
     assert (bag.scan_topic, bag.odom_source) == ("/scan", "/odom")
@@ -81,11 +90,10 @@ def test_zenloc_replay_of_a_ros2_bag_gives_the_carmen_trajectory(data_dir, tmp_p
     service_settings, robot_settings = loopback_pair()
     ep = robot_settings.connect[0]
     with ZenlocService(service_settings) as service:
-        for robot, source, extra in (("carmen", log_path, ("--seconds", seconds)), ("bag", bag_dir, ())):
-            res = invoke("replay", source, "--robot", robot, "--connect", ep, "--no-progress", "--timeout", 60,
-                         *extra)
-            assert res.exit_code == 0, res.stderr + res.stdout
+        res = invoke("replay", bag_dir, "--robot", "bag", "--connect", ep, "--no-progress", "--timeout", 60)
+        assert res.exit_code == 0, res.stderr + res.stdout
         with open_session(robot_settings) as session:
+            replay_carmen(session, "carmen", log, timeout=60)
             a, b = query_trajectory(session, "carmen"), query_trajectory(session, "bag")
         status = service.robot_status("bag")
     assert len(a) == len(b) == len(log.scans) == status.scans_processed
@@ -103,9 +111,8 @@ def test_zenloc_replay_of_a_ros2_bag_gives_the_carmen_trajectory(data_dir, tmp_p
 @pytest.mark.integration
 @pytest.mark.realdata
 @pytest.mark.timeout(300)
-def test_zenloc_run_of_a_ros1_bag_gives_the_carmen_trajectory(data_dir, tmp_path):
-    log_path = data_dir / "carmen" / "intel.clf.bz2"
-    log = read_carmen(log_path, max_seconds=40)
+def test_zenloc_run_of_a_ros1_bag_gives_the_carmen_trajectory(intel120, tmp_path):
+    log_path, log = intel120.path, head(intel120, 40)
     bag_path = write_ros1_bag(tmp_path / "intel.bag", log)
     assert_same_stream(read_bag(bag_path).messages, carmen_stream(log))
     trajectories = []
@@ -120,8 +127,8 @@ def test_zenloc_run_of_a_ros1_bag_gives_the_carmen_trajectory(data_dir, tmp_path
     assert np.degrees(heading_error(pa[:, 2], pb[:, 2]).max()) <= 0.01
 
 
-def test_mcap_storage_reads_the_same(data_dir, tmp_path):
-    log = read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=5)
+def test_mcap_storage_reads_the_same(intel120, tmp_path):
+    log = head(intel120, 5)
     db3 = read_bag(write_ros2_bag(tmp_path / "a", log)).messages
     mcap_dir = write_ros2_bag(tmp_path / "b", log, storage="mcap")
     assert_same_stream(read_bag(next(mcap_dir.glob("*.mcap"))).messages, db3)  # the file names its bag
@@ -275,11 +282,14 @@ def test_unreadable_or_empty_bags_are_data_errors(tmp_path):
         read_bag(clouds_only)
 
 
-def test_convert_command_writes_a_bag_the_reader_takes(data_dir, tmp_path):
-    out = tmp_path / "intel10"
-    res = invoke("convert", data_dir / "carmen" / "intel.clf.bz2", out, "--seconds", 10)
+def test_convert_command_writes_a_bag_the_reader_takes(tmp_path):
+    from tests.test_cli_commands import write_carmen
+
+    log = tmp_path / "corridor.clf"
+    write_carmen(log, scans=20)
+    out = tmp_path / "corridor_bag"
+    res = invoke("convert", log, out)
     assert res.exit_code == 0, res.output
-    bag = read_bag(out)
-    assert "scans on /scan" in " ".join(res.output.split()) and len(bag.scans) > 40
-    assert all(isinstance(m, (Odometry2D, LaserScan2D)) for m in bag.messages)
-    assert invoke("convert", data_dir / "carmen" / "intel.clf.bz2", out).exit_code == 6  # exists: not overwritten
+    assert "20 scans on /scan" in " ".join(res.output.split())
+    assert_same_stream(read_bag(out).messages, carmen_stream(read_carmen(log)))
+    assert invoke("convert", log, out).exit_code == 6  # exists: not overwritten
