@@ -909,9 +909,11 @@ class ExploreTarget(_Model):
 
 
 class MapQuery(_Model):
-    format: Optional[Literal["file", "grid", "png"]] = Field(
-        None, description="file: the 2D laser map file; grid: TraversabilityMap; png: the grid as PNG bytes; "
-                          "none: the robot's own kind (file for 2D lasers, grid for the turntable scanner)")
+    format: Optional[Literal["file", "grid", "png", "ply"]] = Field(
+        None, description="file: the 2D laser map file; grid: TraversabilityMap; png: PNG bytes (a 2D laser's "
+                          "occupancy grid, the turntable scanner's traversability grid); ply: a 3D robot's "
+                          "cloud (binary PLY); none: the robot's own kind (file for 2D lasers, grid for the "
+                          "turntable scanner)")
 
 
 def parse_plan_query(parameters: str) -> PlanQuery:
@@ -920,5 +922,5 @@ def parse_plan_query(parameters: str) -> PlanQuery:
 
 
 def parse_map_query(parameters: str) -> MapQuery:
-    """Parse "[format=file|grid|png]"."""
+    """Parse "[format=file|grid|png|ply]"."""
     return _parse_parameters(MapQuery, parameters)

@@ -24,6 +24,7 @@ from frontends.se2 import between, compose
 from frontends.sweep3d import Sweep3DConfig, SweepFrontend, SweepResult
 from frontends.voxel_features import voxel_features
 from graph.fuser import FuserConfig
+from graph.occupancy import place_scans
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
 from .errors import NotReady
@@ -175,3 +176,10 @@ class SweepPipeline(OdometryFusion):
     # -- queries --------------------------------------------------------------------------------
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         return self.graph.trajectory()
+
+    def world_points(self) -> np.ndarray:
+        """Every keyframe's deskewed (kept) points at the graph's current poses: the robot's 3D
+        map (map frame; what ``map?format=ply`` sends)."""
+        if not self.keyframes:
+            raise NotReady(f"robot {self.name!r} has no sweep yet: no map")
+        return place_scans(self.graph.poses(fresh=False), [kf.cloud.points for kf in self.keyframes])[0]

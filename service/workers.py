@@ -119,16 +119,48 @@ class LocalBackend:
         return pipe
 
     def map_reply(self, fmt) -> bytes:
-        """zenloc/<robot>/map: the 2D map file, or the turntable robot's grid (message or PNG)."""
-        turntable = hasattr(self.pipeline, "add_frame")
+        """zenloc/<robot>/map: the 2D map file or its occupancy grid as PNG; the turntable
+        robot's traversability grid (message or PNG); a 3D robot's cloud as PLY."""
+        pipe = self.pipeline
+        turntable = hasattr(pipe, "add_frame")
         if fmt is None:
             fmt = "grid" if turntable else "file"
+        if fmt == "ply":
+            return self.cloud_ply()
         if fmt == "file":
             if turntable:
-                raise BadInput(f"robot {self.pipeline.name!r} maps with a turntable scanner: ask for "
-                               "format=grid or format=png")
+                raise BadInput(f"robot {pipe.name!r} maps with a turntable scanner: ask for "
+                               "format=grid, png or ply")
             return self.map_bytes()
+        if fmt == "png" and not turntable:
+            return self.occupancy_png()
         return self.grid(fmt)
+
+    def occupancy_png(self) -> bytes:
+        """A 2D laser robot's occupancy grid (its keyframe scans at the graph's poses) as PNG."""
+        from .durable import snapshot
+        from .export import map_occupancy
+
+        pipe = self.pipeline
+        if not isinstance(pipe, RobotPipeline):
+            kind = "a spinning laser: ask for format=ply" if hasattr(pipe, "add_sweep") else \
+                "a saved map it localizes on: it makes no map of its own"
+            raise BadInput(f"robot {pipe.name!r} has {kind}")
+        if not len(pipe.graph):
+            raise NotReady(f"robot {pipe.name!r} has no keyframes yet")
+        return map_occupancy(snapshot(pipe)).to_png()
+
+    def cloud_ply(self) -> bytes:
+        """A 3D robot's world cloud (sweeps, or turntable scans) as a binary PLY."""
+        from .export import ply_bytes
+
+        pipe = self.pipeline
+        if not hasattr(pipe, "world_points"):
+            raise BadInput(f"robot {pipe.name!r} has a 2D laser: no 3D cloud (ask for format=file or png)")
+        pts = pipe.world_points()
+        if not len(pts):
+            raise NotReady(f"robot {pipe.name!r} has no complete scan yet: no cloud")
+        return ply_bytes(pts)
 
     def grid(self, fmt: str) -> bytes:
         """The traversability map: a TraversabilityMap message, or PNG bytes."""
