@@ -28,7 +28,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .traversability import MAX_CELLS, png_bytes
+from .traversability import MAX_CELLS, TraversabilityGrid, png_bytes
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100              # ROS nav_msgs/OccupancyGrid values
 PNG_KEY = "zenloc:occupancy"                       # tEXt keyword of the grid's georeference
@@ -64,18 +64,11 @@ class OccupancyGrid:
     def shape(self) -> tuple[int, int]:
         return self.log_odds.shape
 
-    @property
-    def extent(self) -> tuple[float, float, float, float]:
-        """(xmin, ymin, xmax, ymax) in metres."""
-        h, w = self.shape
-        x0, y0 = self.origin
-        return x0, y0, x0 + w * self.resolution, y0 + h * self.resolution
-
-    def cell_of(self, xy) -> np.ndarray:
-        """(..., 2) world xy -> (..., 2) int cells (row, col); may lie outside the grid."""
-        xy = np.asarray(xy, float)
-        return np.stack([np.floor((xy[..., 1] - self.origin[1]) / self.resolution),
-                         np.floor((xy[..., 0] - self.origin[0]) / self.resolution)], -1).astype(np.int64)
+    # the traversability grid's cell geometry (the same origin, resolution and row/col layout)
+    extent = TraversabilityGrid.extent
+    cell_of = TraversabilityGrid.cell_of
+    centre_of = TraversabilityGrid.centre_of
+    inside = TraversabilityGrid.inside
 
     def states(self) -> np.ndarray:
         """(H, W) int8: OCCUPIED, FREE or UNKNOWN per cell."""
