@@ -457,6 +457,8 @@ def serve(
             z["connect"] = connect
         if mode is not None:
             z["mode"] = mode
+        if z["mode"] == "client" and not listen:
+            z["listen"] = []  # a client reaches its router; it does not listen
         if scouting is not None:
             z["multicast_scouting"] = scouting
         z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
@@ -524,6 +526,8 @@ def router(
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
+    print_config: bool = typer.Option(False, "--print-config", help="print the equivalent configuration for "
+                                      "zenoh's own zenohd (JSON) and exit"),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the LAN's zenoh router (robots and the service connect to it as clients)."""
@@ -537,6 +541,13 @@ def router(
             settings = router_settings(listen, users, service_user, tls, zenoh_config)
         except ValidationError as exc:
             raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        if print_config:
+            from .session import config_document  # noqa: PLC0415
+
+            if zenoh_config is not None:
+                raise BadInput("--print-config prints zenloc's settings only; merge --zenoh-config yourself")
+            print(json.dumps(config_document(settings), indent=2))
+            return
         stop = threading.Event()
         previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
