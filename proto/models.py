@@ -631,6 +631,9 @@ class ServiceStatus(_Model):
     version: str = Field(min_length=1, max_length=64)
     uptime_s: Finite = Field(ge=0, description="seconds since service start")
     robots: list[RobotStatus] = Field(default_factory=list)
+    unattributed_errors: dict[CodeName, Count] = Field(
+        default_factory=dict, description="refused input no robot's status counts, by code: keys naming no "
+                                          "valid robot (no errors key to answer on), robots not created yet")
 
 
 class PoseQuery(_Model):

@@ -700,8 +700,10 @@ class ZenlocService:
     def status(self) -> ServiceStatus:
         with self._lock:
             robots = list(self._robots.values())
+            unattributed = dict(self.unattributed)
         uptime = 0.0 if self._started_at is None else time.monotonic() - self._started_at
-        return ServiceStatus(version=VERSION, uptime_s=uptime, robots=[r.status() for r in robots])
+        return ServiceStatus(version=VERSION, uptime_s=uptime, robots=[r.status() for r in robots],
+                             unattributed_errors=unattributed)
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         """True once every robot's queue is empty and its worker idle (for tests and tools)."""
