@@ -36,6 +36,7 @@ from .names import validate_name
 __all__ = [
     "MAX_BEAMS",
     "MAX_TRAJECTORY",
+    "MAX_STAMP",
     "KNOWN_ERROR_CODES",
     "MAX_SWEEP_LINES",
     "MAX_SWEEP_POINTS",
@@ -79,6 +80,9 @@ FOV_SLACK = 1e-6  # drivers often report n = 2pi/inc + 1 beams; allow the roundi
 MAX_ANGLE_INCREMENT = 0.2
 MAX_RANGE = 1000.0
 MAX_INT = 2**63 - 1  # keep counters representable as int64 for non-Python peers
+# Input stamps above this (year 2286 in UNIX seconds) are a unit mistake (ms, ns) or garbage:
+# at 1e18 s a float64 cannot tell two scans a microsecond apart.
+MAX_STAMP = 1e10
 
 # Codes the service emits in ErrorReply.code. Documentation, not an enum: the
 # field accepts any name so older clients survive new codes.
@@ -416,7 +420,7 @@ def _range_max_field():
 
 
 class LaserScan2D(_Beams, _Model):
-    stamp: Finite = Field(gt=0, description=_STAMP)
+    stamp: Finite = Field(gt=0, le=MAX_STAMP, description=_STAMP)
     seq: Count = Field(description="sender's scan counter, echoed in ScanAck.seq")
     frame_id: FrameName = Field("laser", description="sensor frame name")
     mount: Pose2D = Field(default_factory=Pose2D, description="sensor pose in base_link (m, rad)")
@@ -456,7 +460,7 @@ class SpinningSweep(_Beams, _Model):
     moves during a sweep: undoing that motion (with line_stamps) is the receiver's job.
     """
 
-    stamp: Finite = Field(gt=0, description=_STAMP + "; of the last scanline")
+    stamp: Finite = Field(gt=0, le=MAX_STAMP, description=_STAMP + "; of the last scanline")
     seq: Count = Field(description="sender's sweep counter")
     frame_id: FrameName = Field("spin_laser", description="sensor frame name")
     mount: Pose3D = Field(description="spin frame in base_link; the spin axis is its x axis")
@@ -505,7 +509,7 @@ class SpinningSweep(_Beams, _Model):
 
 
 class Odometry2D(_PoseLike, _Model):
-    stamp: Finite = Field(gt=0, description=_STAMP)
+    stamp: Finite = Field(gt=0, le=MAX_STAMP, description=_STAMP)
     x: Finite = Field(description="metres, odometry frame")
     y: Finite = Field(description="metres, odometry frame")
     theta: Finite = Field(description="radians, odometry frame")
@@ -826,7 +830,7 @@ class TurntableFrame(_Model):
     ``step`` is ``steps - 1`` (or when a frame of the next scan arrives).
     """
 
-    stamp: Finite = Field(gt=0, description=_STAMP)
+    stamp: Finite = Field(gt=0, le=MAX_STAMP, description=_STAMP)
     seq: Count = Field(description="sender's frame counter, echoed in ScanAck.seq")
     frame_id: FrameName = Field("turntable_camera", description="sensor frame name")
     scan_id: Count = Field(description="which 360-deg scan this frame belongs to (increasing)")

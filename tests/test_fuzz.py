@@ -3,8 +3,31 @@ real Intel segment, and the fixes it led to. The full 10,000 cases: benchmarks/b
 
 from __future__ import annotations
 
+import pytest
+
 from proto import keys, wire
-from tests.test_service_support import harness, odom, wait_until  # noqa: F401
+from proto.errors import ValidationFailed
+from proto.models import MAX_STAMP, LaserScan2D, Odometry2D, SpinningSweep, TurntableFrame
+from tests.fuzz import Context, _construct, _set, frame, generate, sweep
+from tests.test_service_support import T0, harness, odom, reframe, scan, wait_until  # noqa: F401
+
+SCANS = (LaserScan2D, SpinningSweep, TurntableFrame)
+
+
+def test_the_generator_is_seeded_and_says_what_it_expects():
+    ctx = Context("r1", "laser", 1000.0, 1100.0, 300)
+    a, b = list(generate(3, ctx)), list(generate(3, ctx))
+    same = [(c.key, c.payload, c.parameters, c.code) for c in a]
+    assert same == [(c.key, c.payload, c.parameters, c.code) for c in b]
+    assert [c.payload for c in a] != [c.payload for c in generate(4, ctx)]
+    for c in a:  # what the contract alone decides, checked without a service
+        if c.query or c.target == "bad_name" or c.code not in ("decode", "validation"):
+            continue
+        if c.category == "wrong_type" and c.code == "validation":
+            continue  # well-formed: refused by the robot it is sent to
+        with pytest.raises(Exception) as info:
+            wire.decode(c.payload, expected=Odometry2D if c.label == "odom" else SCANS)
+        assert getattr(info.value, "code", None) == c.code, (c.category, c.what, info.value)
 
 
 # --------------------------------------------------------------------------- what the fuzz found
@@ -16,3 +39,19 @@ def test_refusals_no_robot_status_counts_are_in_the_service_status(harness):
     h.put(keys.odom("newbie"), b"junk")              # a robot it does not create
     assert wait_until(lambda: h.get_one(keys.status())[1].unattributed_errors == {"invalid_key": 1, "decode": 1})
     assert h.service.robots == []
+
+
+@pytest.mark.parametrize("stamp", [1e12, 1.7e18, 1e300])
+def test_absurd_absolute_stamps_are_refused_by_the_contract(harness, stamp):
+    for msg in (odom(0), scan(0), sweep(T0, 1), frame(T0, 1)):
+        data = wire.encode(msg)
+        bad = (_construct(msg, stamp=stamp, line_stamps=msg.line_stamps - msg.stamp + stamp)
+               if hasattr(msg, "line_stamps") else reframe(data, _set("stamp", stamp)))
+        with pytest.raises(ValidationFailed, match="stamp"):
+            wire.decode(bad)
+    wire.decode(wire.encode(Odometry2D(stamp=MAX_STAMP, x=0.0, y=0.0, theta=0.0)))  # the limit itself is fine
+    h = harness()
+    errors = h.errors("nanos")
+    h.put(keys.odom("nanos"), reframe(wire.encode(odom(0)), _set("stamp", stamp)))
+    assert errors.wait_count(1)[0].code == "validation"
+    assert "nanos" not in h.service.robots  # accepted, the robot would have lived on nanoseconds
