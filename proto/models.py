@@ -92,6 +92,7 @@ KNOWN_ERROR_CODES: tuple[str, ...] = (
     "invalid_key",
     "invalid_name",
     "time_backwards",
+    "stamp_jump",
     "unknown_robot",
     "backpressure",
     "oversized",

@@ -491,7 +491,8 @@ def serve(
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
-                               max_input_bytes=cfg.max_input_bytes, data_dir=cfg.data_dir, map_file=cfg.map,
+                               max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
+                               data_dir=cfg.data_dir, map_file=cfg.map,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:

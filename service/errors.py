@@ -18,6 +18,11 @@ class TimeBackwards(BadInput):
     code = "time_backwards"
 
 
+class StampJump(BadInput):
+    """A stamp too far ahead of the robot's stream: accepted, it would refuse all that follows."""
+    code = "stamp_jump"
+
+
 class UnknownRobot(BadInput):
     code = "unknown_robot"
 

@@ -57,7 +57,8 @@ from proto.models import (
 )
 from proto.names import is_valid_name
 
-from .errors import Backpressure, BadInput, DataError, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
+from .errors import (Backpressure, BadInput, DataError, NotReady, ServiceUnavailable, StampJump, TimeBackwards,
+                     UnknownRobot, ZenlocError)
 from .odom_buffer import PoseHistory
 from .durable import durable_pipeline
 from .localization import LocalizationConfig, localization_pipeline
@@ -82,6 +83,9 @@ DEFAULT_MAX_ROBOTS = 64
 # A MAX_BEAMS scan is ~33 KiB, a 60 x 1,081 spinning-laser sweep ~260 KiB; 4 MiB leaves a
 # denser 3D sensor room and still bounds what one message can cost.
 DEFAULT_MAX_INPUT_BYTES = 4 << 20
+# Logs have gaps (fr-clinic: 198 s without a message); an hour more than the wall time since
+# is still a log, a stamp 1e6 s ahead a broken clock or a bad message.
+DEFAULT_MAX_STAMP_JUMP = 3600.0
 _SCAN_TYPES = (LaserScan2D, SpinningSweep, TurntableFrame)
 
 
@@ -94,6 +98,12 @@ class ServiceConfig(BaseModel):
     max_queue: int = Field(DEFAULT_MAX_QUEUE, ge=1, description="messages queued per robot before backpressure")
     max_robots: int = Field(DEFAULT_MAX_ROBOTS, ge=1)
     max_input_bytes: int = Field(DEFAULT_MAX_INPUT_BYTES, ge=1024)
+    max_stamp_jump: float = Field(
+        DEFAULT_MAX_STAMP_JUMP, gt=0,
+        description="seconds a robot's odometry (scan) stamp may run ahead of its previous odometry (scan) "
+                    "stamp, or of its other kind before the first, beyond the wall time passed since: further "
+                    "is refused (stamp_jump), because once taken every later message would be 'time going "
+                    "backwards'")
     status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
     data_dir: Optional[str] = Field(None, description="durable store directory: one DIR/<robot>.zlmap per robot, "
                                                       "written before each scan is acked, resumed on start")
@@ -215,6 +225,7 @@ class _Robot:
         self.discard = True
         self.sensor: Optional[str] = None
         self.last_in = {"odom": -math.inf, "scan": -math.inf}
+        self.last_in_at = {"odom": -math.inf, "scan": -math.inf}  # time.monotonic() of each last_in
         self.counts: Counter = Counter()
         self.errors_by_code: Counter = Counter()
         self.last_stamp: Optional[float] = None
@@ -255,15 +266,30 @@ class _Robot:
             last = self.last_in[kind]
             if msg.stamp < last:
                 raise TimeBackwards(f"{kind} stamp {msg.stamp:.6f} is before the previous {last:.6f}")
+            self._check_jump(kind, msg.stamp)
             if len(self.queue) >= self.max_queue:
                 raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
                                    f"{self.max_queue}); {kind} refused, slow down or wait for acks")
             if kind == "scan":
                 self.sensor = sensor
             self.last_in[kind] = msg.stamp
+            self.last_in_at[kind] = time.monotonic()
             self.last_stamp = msg.stamp if self.last_stamp is None else max(self.last_stamp, msg.stamp)
             self.queue.append((kind, msg, key))
             self.cond.notify_all()
+
+    def _check_jump(self, kind: str, stamp: float) -> None:
+        """Refuse a stamp further ahead of the robot's stream than max_stamp_jump plus the wall time
+        since (a robot back after a day is fine; one message a year ahead is not). Called with cond held."""
+        ref = kind if self.last_in[kind] > -math.inf else ("scan" if kind == "odom" else "odom")
+        last = self.last_in[ref]
+        if last == -math.inf:
+            return
+        elapsed = time.monotonic() - self.last_in_at[ref]  # inf for a stamp restored from the store
+        if stamp - last > self.service.max_stamp_jump + elapsed:
+            raise StampJump(f"{kind} stamp {stamp:.6f} is {stamp - last:.0f} s after the previous {ref} stamp "
+                            f"{last:.6f}: more than max_stamp_jump ({self.service.max_stamp_jump:g} s) plus the "
+                            f"{elapsed:.0f} s passed since")
 
     def request(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` on the worker before its next message (it owns the pipeline)."""
@@ -498,7 +524,8 @@ class ZenlocService:
 
     def __init__(self, settings: ZenohSettings | None = None, pipeline_config: PipelineConfig | None = None, *,
                  max_queue: int = DEFAULT_MAX_QUEUE, max_robots: int = DEFAULT_MAX_ROBOTS,
-                 max_input_bytes: int = DEFAULT_MAX_INPUT_BYTES, session: zenoh.Session | None = None,
+                 max_input_bytes: int = DEFAULT_MAX_INPUT_BYTES, max_stamp_jump: float = DEFAULT_MAX_STAMP_JUMP,
+                 session: zenoh.Session | None = None,
                  pipeline_factory: Callable[[str], RobotPipeline] | None = None,
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
@@ -515,6 +542,7 @@ class ZenlocService:
         self.max_queue = max_queue
         self.max_robots = max_robots
         self.max_input_bytes = max_input_bytes
+        self.max_stamp_jump = max_stamp_jump
         self.drain_on_stop = drain_on_stop
         self.stop_timeout = stop_timeout
         self.data_dir = data_dir

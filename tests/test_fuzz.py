@@ -3,13 +3,15 @@ real Intel segment, and the fixes it led to. The full 10,000 cases: benchmarks/b
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from proto import keys, wire
 from proto.errors import ValidationFailed
-from proto.models import MAX_STAMP, LaserScan2D, Odometry2D, SpinningSweep, TurntableFrame
+from proto.models import MAX_STAMP, LaserScan2D, Odometry2D, ScanAck, SpinningSweep, TurntableFrame
 from tests.fuzz import Context, _construct, _set, frame, generate, sweep
-from tests.test_service_support import T0, harness, odom, reframe, scan, wait_until  # noqa: F401
+from tests.test_service_support import T0, harness, odom, reframe, scan, status_of, wait_until  # noqa: F401
 
 SCANS = (LaserScan2D, SpinningSweep, TurntableFrame)
 
@@ -55,3 +57,40 @@ def test_absurd_absolute_stamps_are_refused_by_the_contract(harness, stamp):
     h.put(keys.odom("nanos"), reframe(wire.encode(odom(0)), _set("stamp", stamp)))
     assert errors.wait_count(1)[0].code == "validation"
     assert "nanos" not in h.service.robots  # accepted, the robot would have lived on nanoseconds
+
+
+def test_a_stamp_far_ahead_is_refused_and_the_robot_goes_on(harness):
+    h = harness()
+    errors = h.errors("r1")
+    acks = h.collect(keys.ack("r1"), ScanAck)
+    h.send("r1", odom(0))
+    h.send("r1", scan(1, seq=1))
+    h.send("r1", Odometry2D(stamp=T0 + 1e6, x=0.0, y=0.0, theta=0.0))   # 11 days ahead
+    h.send("r1", scan(0, seq=99).model_copy(update={"stamp": T0 + 1e6}))
+    h.send("r1", odom(2))   # accepted: the jump did not move the robot's clock
+    h.send("r1", scan(3, seq=3))
+    got = sorted(errors.wait_count(2), key=lambda e: e.key)
+    assert [(e.code, e.key, e.seq) for e in got] == [("stamp_jump", "zenloc/r1/odom", None),
+                                                      ("stamp_jump", "zenloc/r1/scan/laser", 99)]
+    assert all("max_stamp_jump" in e.message for e in got)
+    assert sorted((a.seq, a.accepted) for a in acks.wait_count(3)) == [(1, True), (3, True), (99, False)]
+    h.idle(r1=6)
+    st = status_of(h, "r1")
+    assert (st.odom_rejected, st.scans_rejected, st.scans_processed) == (1, 1, 2)
+    assert st.errors_by_code == {"stamp_jump": 2}
+
+
+def test_the_stamp_jump_allowance_grows_with_the_wall_time_passed(harness):
+    h = harness(max_stamp_jump=0.5)
+    errors = h.errors("r1")
+    h.send("r1", odom(0))
+    h.send("r1", scan(0, seq=1).model_copy(update={"stamp": T0 + 3.0}))  # no scan yet: against the odometry
+    time.sleep(1.0)
+    h.send("r1", Odometry2D(stamp=T0 + 1.2, x=0.0, y=0.0, theta=0.0))  # 1.2 s ahead after 1 s: within 0.5 + 1
+    h.send("r1", Odometry2D(stamp=T0 + 9.0, x=0.0, y=0.0, theta=0.0))  # 7.8 s ahead at once: not
+    got = errors.wait_count(2)
+    h.idle(r1=4)
+    assert sorted((e.code, e.key) for e in got) == [("stamp_jump", "zenloc/r1/odom"),
+                                                     ("stamp_jump", "zenloc/r1/scan/laser")]
+    st = status_of(h, "r1")
+    assert (st.odom_received, st.odom_rejected, st.last_stamp) == (3, 1, pytest.approx(T0 + 1.2))
