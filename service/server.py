@@ -87,6 +87,7 @@ DEFAULT_MAX_INPUT_BYTES = 4 << 20
 # is still a log, a stamp 1e6 s ahead a broken clock or a bad message.
 DEFAULT_MAX_STAMP_JUMP = 3600.0
 _SCAN_TYPES = (LaserScan2D, SpinningSweep, TurntableFrame)
+_SCAN_WORDS = {LaserScan2D: "2D laser scans", SpinningSweep: "sweeps", TurntableFrame: "turntable frames"}
 
 
 class ServiceConfig(BaseModel):
@@ -224,6 +225,7 @@ class _Robot:
         self.stopping = False
         self.discard = True
         self.sensor: Optional[str] = None
+        self.scan_type: Optional[type] = None  # of its first scan, like the sensor: one kind per robot
         self.last_in = {"odom": -math.inf, "scan": -math.inf}
         self.last_in_at = {"odom": -math.inf, "scan": -math.inf}  # time.monotonic() of each last_in
         self.counts: Counter = Counter()
@@ -263,6 +265,10 @@ class _Robot:
                 raise BadInput(
                     f"only one laser per robot is supported for now: robot {self.name!r} already "
                     f"uses sensor {self.sensor!r}, so scans from sensor {sensor!r} are refused")
+            if kind == "scan" and self.scan_type is not None and type(msg) is not self.scan_type:
+                # here, not in the pipeline: queued, its stamp would already have moved the robot's clock
+                raise BadInput(f"robot {self.name!r} maps with {self.scan_type.__name__} messages; "
+                               f"{_SCAN_WORDS[type(msg)]} are refused")
             last = self.last_in[kind]
             if msg.stamp < last:
                 raise TimeBackwards(f"{kind} stamp {msg.stamp:.6f} is before the previous {last:.6f}")
@@ -271,7 +277,7 @@ class _Robot:
                 raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
                                    f"{self.max_queue}); {kind} refused, slow down or wait for acks")
             if kind == "scan":
-                self.sensor = sensor
+                self.sensor, self.scan_type = sensor, type(msg)
             self.last_in[kind] = msg.stamp
             self.last_in_at[kind] = time.monotonic()
             self.last_stamp = msg.stamp if self.last_stamp is None else max(self.last_stamp, msg.stamp)

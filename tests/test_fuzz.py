@@ -94,3 +94,21 @@ def test_the_stamp_jump_allowance_grows_with_the_wall_time_passed(harness):
                                                      ("stamp_jump", "zenloc/r1/scan/laser")]
     st = status_of(h, "r1")
     assert (st.odom_received, st.odom_rejected, st.last_stamp) == (3, 1, pytest.approx(T0 + 1.2))
+
+
+@pytest.mark.parametrize("other", ["sweep", "frame"])
+def test_a_scan_of_another_type_is_refused_before_it_moves_the_robots_clock(harness, other):
+    h = harness()
+    errors = h.errors("r1")
+    acks = h.collect(keys.ack("r1"), ScanAck)
+    h.send("r1", odom(0))
+    h.send("r1", scan(1, seq=1))
+    ahead = (sweep if other == "sweep" else frame)(T0 + 5.0, 77)  # well-formed, a few seconds ahead
+    h.put(keys.scan("r1", "laser"), wire.encode(ahead))
+    h.send("r1", scan(2, seq=2))
+    err = errors.wait_count(1)[0]
+    assert err.code == "validation" and err.seq == 77
+    assert ("sweeps are refused" if other == "sweep" else "turntable frames are refused") in err.message
+    assert sorted((a.seq, a.accepted) for a in acks.wait_count(3)) == [(1, True), (2, True), (77, False)]
+    h.idle(r1=4)
+    assert status_of(h, "r1").scans_processed == 2
