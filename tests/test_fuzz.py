@@ -4,16 +4,56 @@ real Intel segment, and the fixes it led to. The full 10,000 cases: benchmarks/b
 from __future__ import annotations
 
 import time
+from collections import Counter
 
 import pytest
 
 from proto import keys, wire
 from proto.errors import ValidationFailed
 from proto.models import MAX_STAMP, LaserScan2D, Odometry2D, ScanAck, SpinningSweep, TurntableFrame
-from tests.fuzz import Context, _construct, _set, frame, generate, sweep
+from tests.fuzz import (CATEGORIES, SCAN_TYPES, Context, _construct, _set, expected_errors_by_code, frame, generate,
+                        head, run_replay, sweep, tally, trajectory_difference)
 from tests.test_service_support import T0, harness, odom, reframe, scan, status_of, wait_until  # noqa: F401
 
+ROBOT = "intel"
 SCANS = (LaserScan2D, SpinningSweep, TurntableFrame)
+
+
+# --------------------------------------------------------------------------- the fuzz, short form
+
+
+@pytest.mark.integration
+@pytest.mark.realdata
+@pytest.mark.timeout(240)
+def test_malformed_input_on_every_key_leaves_a_replaying_robot_undisturbed(intel_head):
+    log = head(intel_head, 60.0)
+    n = 400
+    clean = run_replay(log, ROBOT)
+    run = run_replay(log, ROBOT, generate(7, Context.of(log, ROBOT, n)), n)
+
+    assert clean.replay_error is None and clean.valid_refused() == []
+    assert run.replay_error is None and run.alive and run.crashes == 0
+    assert run.valid_refused() == [], run.valid_refused()
+    wrong = [v for v in run.verdicts if v.result != "expected" or v.accepted]
+    assert not wrong, [(v.case.category, v.case.key, v.case.what, v.case.code, v.result, v.got, v.accepted)
+                       for v in wrong[:10]]
+    assert len(run.verdicts) == n and not run.unmatched and not run.ghosts_created
+    # the counts agree: the valid robot's own, and those of keys naming no robot it has
+    assert run.robot_status.errors_by_code == expected_errors_by_code(run.verdicts, ROBOT)
+    assert run.status.unattributed_errors == Counter(
+        v.case.code for v in run.verdicts if not v.case.query and v.case.target != "valid")
+    # the valid robot ends where a clean replay of the same segment ends
+    dxy, dtheta = trajectory_difference(clean.trajectory, run.trajectory)
+    assert dxy < 1e-3 and dtheta < 1e-3, (dxy, dtheta)
+    assert len(run.trajectory) == len(log.scans)
+    # and the fuzz reached every category, every input type, the valid robot's keys and others'
+    per_category = tally(run.verdicts, lambda c: c.category)
+    assert set(per_category) == {name for name, _ in CATEGORIES if name != "query"} | {"bad_query", "query_no_answer"}
+    labels = set(tally(run.verdicts, lambda c: c.label))
+    assert {"odom", "bad layout"} | {f"scan {t}" for t in SCAN_TYPES} <= labels
+    assert {"pose?", "trajectory?", "status?", "map?", "relocalize?", "plan?", "explore?", "zenloc/status?"} <= labels
+    targets = Counter(v.case.target for v in run.verdicts)
+    assert min(targets[t] for t in ("valid", "ghost", "bad_name")) >= 8, targets
 
 
 def test_the_generator_is_seeded_and_says_what_it_expects():
