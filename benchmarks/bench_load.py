@@ -16,6 +16,11 @@ scans sent / processed / refused (by code), odometry sent / refused, pose-query 
 (a query on zenloc/<robot>/pose every 20 ms, as PoseProber does) and the relation error
 where the log has relations; for the service CPU, peak RSS and wall time vs data time.
 Target: pose-query p99 <= 5 ms, every scan processed or explicitly refused.
+
+A control runs meanwhile: the same prober, alone in a process of its own, against a bare
+zenoh queryable in another process. Its latency is what zenoh and the machine's
+scheduling cost by themselves under the same load (on a shared machine, mostly the
+other load); the robots' figures beyond it are the service's (and the robot process's).
 """
 
 from __future__ import annotations
@@ -181,6 +186,57 @@ def robot_main(name: str, log_name: str, part: int, parts: int, seconds: float, 
     out.write_text(json.dumps(figures))
 
 
+# --------------------------------------------------------------------------- the control
+
+
+NULL_ROBOT = "null"
+
+
+def null_service_main(endpoint: str) -> None:
+    """A bare zenoh queryable on zenloc/null/pose in a process of its own, answering a fixed
+    PoseEstimate2D: what a pose query costs with zenoh and this machine's scheduling alone."""
+    from proto import keys, wire
+    from proto.models import PoseEstimate2D
+    from service.session import ZenohSettings, open_session
+
+    payload = wire.encode(PoseEstimate2D(stamp=1.0, x=0.0, y=0.0, theta=0.0, covariance=np.eye(3),
+                                                source="fused"))
+
+    def answer(query) -> None:
+        query.reply(keys.pose(NULL_ROBOT), payload)
+        query.drop()
+
+    with open_session(ZenohSettings(listen=[endpoint])) as session:
+        q = session.declare_queryable(keys.pose(NULL_ROBOT), answer)
+        print("READY", flush=True)
+        sys.stdin.read()  # until the benchmark closes our stdin
+        q.undeclare()
+
+
+def control_main(endpoint: str, mode: str, seconds: float, out: Path, probe_period: float) -> None:
+    """The robots' prober, alone in its process, against the bare queryable, for as long as they replay."""
+    from proto import keys
+    from proto.models import PoseEstimate2D
+    from service.replay import PoseProber, query_one
+    from service.session import ZenohSettings, open_session
+
+    with open_session(ZenohSettings(mode=mode, connect=[endpoint])) as session:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                query_one(session, keys.pose(NULL_ROBOT), PoseEstimate2D, 1.0)
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.1)
+        print("READY", flush=True)
+        sys.stdin.readline()  # GO
+        with PoseProber(session, NULL_ROBOT, probe_period) as prober:
+            time.sleep(seconds)
+    out.write_text(json.dumps({"latencies": prober.latencies_ms, "timeouts": prober.timeouts}))
+
+
 # --------------------------------------------------------------------------- the benchmark
 
 
@@ -206,7 +262,8 @@ def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_per
     endpoint = f"tcp/127.0.0.1:{port}"
     service = subprocess.Popen([str(ZENLOC), "serve", "--listen", endpoint, "--log-level", "WARNING",
                                 "--status-every", "3600"], stdin=subprocess.DEVNULL)
-    procs: list[subprocess.Popen] = []
+    procs: list[subprocess.Popen] = []  # the robots, then the control prober
+    helpers: list[subprocess.Popen] = []
     try:
         with open_session(ZenohSettings(connect=[endpoint])) as s:
             wait_for_service(s, 60.0)
@@ -219,6 +276,16 @@ def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_per
                     [sys.executable, __file__, "--robot-worker", name, log, str(part), str(parts), str(seconds),
                      endpoint, mode, str(out), str(probe_period)],
                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
+            null_endpoint = f"tcp/127.0.0.1:{free_port()}"
+            null = subprocess.Popen([sys.executable, __file__, "--null-service", null_endpoint],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            helpers.append(null)
+            if null.stdout.readline().strip() != "READY":
+                raise RuntimeError("the control queryable did not start")
+            control_out = Path(tmp) / "control.json"
+            procs.append(subprocess.Popen(
+                [sys.executable, __file__, "--control-prober", null_endpoint, mode, str(seconds), str(control_out),
+                 str(probe_period)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True))
             t_warm = time.perf_counter()
             for p in procs:
                 line = p.stdout.readline()
@@ -251,7 +318,14 @@ def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_per
             if failed:
                 raise RuntimeError(f"{len(failed)} robot processes failed (exit codes {failed})")
             results = [json.loads(o.read_text()) for o in outs]
+            control = json.loads(control_out.read_text())
     finally:
+        for p in helpers:
+            p.stdin.close()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
         for p in procs:
             if p.poll() is None:
                 p.kill()
@@ -272,7 +346,8 @@ def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_per
         "service_main_cpu_pct_core": 100 * cpu_main / wall,
         "robots_cpu_pct_core": 100 * sum(r["cpu_s"] for r in results) / wall,
         "peak_rss_mb_sampled": rss_peak / 1024, "peak_rss_mb_sum_of_peaks": hwm / 1024,
-        "latency_ms_all": _latency(lat_all), "loadavg_before": load0, "loadavg_after": load1, "cores": cores,
+        "latency_ms_all": _latency(lat_all),
+        "control_latency_ms": _latency(control["latencies"]) | {"timeouts": control["timeouts"]}, "loadavg_before": load0, "loadavg_after": load1, "cores": cores,
         "all_accounted": all(_accounted(r) for r in results),
     }
 
@@ -316,6 +391,9 @@ def print_report(res: dict, markdown: bool) -> None:
     print(f"\nall robots: pose query p50 {a['p50']:.2f} ms, p99 {a['p99']:.2f} ms, max {a['max']:.1f} ms "
           f"({a['count']} queries); every scan processed or explicitly refused: "
           f"{'yes' if res['all_accounted'] else 'NO'}")
+    c = res["control_latency_ms"]
+    print(f"control (the same prober alone in its process, against a bare zenoh queryable in another, "
+          f"meanwhile): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, max {c['max']:.1f} ms ({c['count']} queries)")
     print(f"service ({res['service_processes']} processes: zenloc serve + its pipeline processes): CPU "
           f"{res['service_cpu_pct_core']:.0f} % of one core ({res['service_cpu_pct_machine']:.0f} % of the "
           f"{res['cores']}-core machine; the serve process alone {res['service_main_cpu_pct_core']:.0f} %), "
@@ -332,6 +410,11 @@ def main() -> None:
         name, log, part, parts, seconds, endpoint, mode, out, period = sys.argv[2:11]
         robot_main(name, log, int(part), int(parts), float(seconds), endpoint, mode, Path(out), float(period))
         return
+    if len(sys.argv) > 1 and sys.argv[1] == "--null-service":
+        return null_service_main(sys.argv[2])
+    if len(sys.argv) > 1 and sys.argv[1] == "--control-prober":
+        endpoint, mode, seconds, out, period = sys.argv[2:7]
+        return control_main(endpoint, mode, float(seconds), Path(out), float(period))
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=120.0, help="data seconds each robot replays")
