@@ -39,16 +39,27 @@ log = logging.getLogger("zenloc.replay")
 MAX_ERRORS_KEPT = 10_000
 _SUPPORTS_SCAN_ODOM = "odom" in LaserScan2D.model_fields
 
-_BY_CODE: dict[str, type[ZenlocError]] = {
-    "unknown_robot": UnknownRobot,
-    "not_ready": NotReady,
-    "validation": BadInput,
-    "time_backwards": BadInput,
-    "invalid_key": BadInput,
-    "invalid_name": BadInput,
-    "decode": BadInput,
-    "oversized": BadInput,
-}
+def _descendants(cls: type) -> list[type]:
+    out, todo = [], [cls]
+    while todo:
+        c = todo.pop(0)
+        out.append(c)
+        todo.extend(c.__subclasses__())
+    return out
+
+
+def _service_errors() -> dict[str, type[ZenlocError]]:
+    """Each service error code -> its class (the hierarchy in service/errors.py); the codes of
+    proto's own errors (a message that did not decode or validate) are bad input."""
+    out: dict[str, type[ZenlocError]] = {}
+    for cls in _descendants(ZenlocError):
+        out.setdefault(cls.code, cls)
+    for cls in _descendants(ProtoError):
+        out.setdefault(cls.code, BadInput)
+    return out
+
+
+_BY_CODE = _service_errors()
 
 
 def error_from_reply(reply: ErrorReply) -> ZenlocError:
