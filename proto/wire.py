@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 import struct
-from typing import Any, Union
+from typing import Any, Optional, Union
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -65,7 +65,7 @@ from .models import (
     Trajectory2D,
 )
 
-__all__ = ["MAGIC", "WIRE_VERSION", "MAX_MESSAGE_BYTES", "TYPE_IDS", "encode", "decode"]
+__all__ = ["MAGIC", "WIRE_VERSION", "MAX_MESSAGE_BYTES", "TYPE_IDS", "encode", "decode", "peek"]
 
 MAGIC = b"ZL"
 WIRE_VERSION = 1
@@ -103,6 +103,7 @@ _TAG = "$nd"
 _DESC_KEYS = frozenset(("dtype", "shape", "offset", "nbytes"))
 _DTYPES = {"<f4": np.dtype("<f4"), "<f8": np.dtype("<f8"), "|u1": np.dtype("|u1")}  # u1: images, PNG bytes
 _MAX_NDIM = 4
+_MAX_PEEK_HEADER = 64 * 1024  # peek() reads a header this long at most
 
 Expected = Union[type, tuple[type, ...], None]
 
@@ -330,3 +331,24 @@ def decode(data: bytes | bytearray | memoryview, expected: Expected = None) -> B
         raise
     except Exception as exc:  # RecursionError on absurd nesting, MemoryError, ...
         raise DecodeError(f"malformed message ({type(exc).__name__}: {exc})") from None
+
+
+def peek(data: bytes) -> tuple[Optional[type], Optional[int], Optional[float]]:
+    """(message type, seq, stamp) from a frame's prefix and header alone, without its arrays
+    or validation: enough to answer a message that is refused unread (backpressure).
+    Whatever cannot be told is None; never raises for bad input."""
+    try:
+        magic, version, type_id, hlen = _PREFIX.unpack_from(data)
+        if magic != MAGIC or version != WIRE_VERSION or hlen > _MAX_PEEK_HEADER:
+            return None, None, None
+        header = json.loads(bytes(data[_PREFIX.size : _PREFIX.size + hlen]))
+    except (struct.error, TypeError, ValueError, RecursionError):
+        return None, None, None
+    cls = _BY_ID.get(type_id)
+    if not isinstance(header, dict):
+        return cls, None, None
+    seq, stamp = header.get("seq"), header.get("stamp")
+    seq = seq if isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**63 else None
+    stamp = float(stamp) if isinstance(stamp, (int, float)) and not isinstance(stamp, bool) \
+        and math.isfinite(stamp) else None
+    return cls, seq, stamp

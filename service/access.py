@@ -27,7 +27,7 @@ from proto.names import validate_name
 
 from .errors import BadInput, DataError
 
-__all__ = ["AccessControl", "read_users", "acl_rules"]
+__all__ = ["AccessControl", "read_users", "acl_rules", "rate_limits"]
 
 # every message type zenoh's access control knows
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -129,3 +129,14 @@ def acl_rules(access: AccessControl) -> dict:
                          "subjects": [f"robot-{r}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
+
+
+def rate_limits(max_rate: float) -> list[dict]:
+    """zenoh's ``downsampling`` section: at most ``max_rate`` messages per second on each robot's
+    input keys, counted per connected session (one robot's flood never uses another's share).
+    The excess is dropped by zenoh before it reaches the service - silently, so set it above
+    what any real sensor sends (the service answers everything that does reach it)."""
+    p = keys.PREFIX
+    return [{"id": "robot-inputs", "flows": ["ingress"], "messages": ["put"],
+             "rules": [{"key_expr": f"{p}/*/odom", "freq": float(max_rate)},
+                       {"key_expr": f"{p}/*/scan/*", "freq": float(max_rate)}]}]

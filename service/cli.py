@@ -527,6 +527,9 @@ def router(
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
+    max_rate: Optional[float] = typer.Option(None, "--max-rate", help="flood guard: messages per second each "
+                                             "robot session may send on its odom and on its scan keys; the excess "
+                                             "is dropped at the router (set it above any real sensor's rate)"),
     print_config: bool = typer.Option(False, "--print-config", help="print the equivalent configuration for "
                                       "zenoh's own zenohd (JSON) and exit"),
     log_level: str = typer.Option("INFO", "--log-level"),
@@ -539,7 +542,7 @@ def router(
 
         try:
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
-            settings = router_settings(listen, users, service_user, tls, zenoh_config)
+            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate)
         except ValidationError as exc:
             raise BadInput(f"invalid option: {_first_problem(exc)}") from None
         if print_config:

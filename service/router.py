@@ -26,11 +26,12 @@ log = logging.getLogger("zenloc.router")
 
 def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Path] = None,
                     service_user: str = "zenloc", tls: Optional[TlsSettings] = None,
-                    config_file: Optional[Path] = None) -> ZenohSettings:
-    """Router settings; with ``users_file`` every session must log in and robots are confined."""
+                    config_file: Optional[Path] = None, max_input_rate: Optional[float] = None) -> ZenohSettings:
+    """Router settings; with ``users_file`` every session must log in and robots are confined;
+    ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
     access = AccessControl.from_users(users_file, service_user) if users_file is not None else None
     return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
-                         tls=tls, access=access, config_file=config_file)
+                         tls=tls, access=access, config_file=config_file, max_input_rate=max_input_rate)
 
 
 def run_router(settings: ZenohSettings, stop: threading.Event,

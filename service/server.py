@@ -27,6 +27,7 @@ import logging
 import math
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from collections import Counter, deque
 from typing import Callable, Optional
@@ -197,6 +198,13 @@ def _has_wildcard(key: str) -> bool:
 _KIND_FIELD = {"odom": "odom", "scan": "scans"}
 
 
+@dataclass(frozen=True, slots=True)
+class _Unread:
+    """What a refused, undecoded scan's ack needs (from its header)."""
+    seq: int
+    stamp: float
+
+
 # --------------------------------------------------------------------------- pipeline backends
 #
 # --------------------------------------------------------------------------- one robot
@@ -256,11 +264,24 @@ class _Robot:
                 self.counts[f"{_KIND_FIELD[kind]}_rejected"] += 1
             self.errors_by_code[code] += 1
 
-    def submit(self, kind: str, msg, key: str, sensor: Optional[str]) -> None:
-        """Enqueue a validated message or raise the reason it is refused."""
+    def submit(self, kind: str, payload, key: str, sensor: Optional[str]) -> None:
+        """Enqueue an input (its bytes, or the message when already decoded) or raise Backpressure.
+
+        Only this runs on zenoh's input thread, which every robot shares: decoding and
+        checking happen on this robot's own worker (``_input``), so a robot flooding big or
+        bad messages spends its own time, not the others'."""
         with self.cond:
             if self.stopping:
                 raise ServiceUnavailable("the service is shutting down")
+            if len(self.queue) >= self.max_queue:
+                raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
+                                   f"{self.max_queue}); {kind} refused, slow down or wait for acks")
+            self.queue.append((kind, payload, key, sensor))
+            self.cond.notify_all()
+
+    def _admit(self, kind: str, msg, sensor: Optional[str]) -> None:
+        """On the worker, in arrival order: refuse what would corrupt the robot's stream."""
+        with self.cond:
             if kind == "scan" and self.sensor is not None and sensor != self.sensor:
                 raise BadInput(
                     f"only one laser per robot is supported for now: robot {self.name!r} already "
@@ -273,16 +294,24 @@ class _Robot:
             if msg.stamp < last:
                 raise TimeBackwards(f"{kind} stamp {msg.stamp:.6f} is before the previous {last:.6f}")
             self._check_jump(kind, msg.stamp)
-            if len(self.queue) >= self.max_queue:
-                raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
-                                   f"{self.max_queue}); {kind} refused, slow down or wait for acks")
             if kind == "scan":
                 self.sensor, self.scan_type = sensor, type(msg)
             self.last_in[kind] = msg.stamp
             self.last_in_at[kind] = time.monotonic()
             self.last_stamp = msg.stamp if self.last_stamp is None else max(self.last_stamp, msg.stamp)
-            self.queue.append((kind, msg, key))
-            self.cond.notify_all()
+
+    def _input(self, kind: str, payload, key: str, sensor: Optional[str]) -> None:
+        msg = None
+        try:
+            msg = wire.decode(payload, expected=Odometry2D if kind == "odom" else _SCAN_TYPES) \
+                if isinstance(payload, bytes) else payload
+            self._admit(kind, msg, sensor)
+        except (ProtoError, ZenlocError) as exc:
+            self.service._refuse(self, self.name, kind, key, exc, seq=getattr(msg, "seq", None))
+            if kind == "scan" and msg is not None:
+                self.service._ack(self.name, msg, accepted=False, processing_ms=0.0)
+            return
+        (self._odometry if kind == "odom" else self._scan)(msg, key)
 
     def _check_jump(self, kind: str, stamp: float) -> None:
         """Refuse a stamp further ahead of the robot's stream than max_stamp_jump plus the wall time
@@ -387,8 +416,7 @@ class _Robot:
                 if callable(item):
                     item()
                 else:
-                    kind, msg, key = item
-                    (self._odometry if kind == "odom" else self._scan)(msg, key)
+                    self._input(*item)
             except Exception:  # a bug, not bad input: keep the robot alive
                 log.exception("robot %s: unexpected error in worker", self.name)
             finally:
@@ -399,10 +427,8 @@ class _Robot:
             # not silent either: each gets its error reply (and each scan its ack)
             log.info("robot %s: discarding %d queued messages at shutdown", self.name, len(discarded))
             exc = ServiceUnavailable("the service is shutting down; message discarded unprocessed")
-            for kind, msg, key in discarded:
-                self.service._refuse(self, self.name, kind, key, exc, seq=getattr(msg, "seq", None))
-                if kind == "scan":
-                    self.service._ack(self.name, msg, accepted=False, processing_ms=0.0)
+            for kind, payload, key, _ in discarded:
+                self.service._refuse_unread(self, self.name, kind, key, payload, exc)
 
     def _failed(self, kind: str, key: str, exc: BaseException, seq: Optional[int] = None) -> None:
         if isinstance(exc, WorkerFailed) or not isinstance(exc, (ZenlocError, ProtoError)):
@@ -799,7 +825,8 @@ class ZenlocService:
     def _accept(self, kind: str, key: str, payload: zenoh.ZBytes) -> None:
         robot: Optional[_Robot] = None
         name = _robot_chunk(key)
-        msg = None
+        msg = data = None
+        unread = False
         try:
             with self._lock:
                 robot = self._robots.get(name) if name is not None else None
@@ -813,15 +840,33 @@ class ZenlocService:
             if size > self.max_input_bytes:
                 raise MessageTooLarge(f"{size}-byte {kind} message exceeds this service's input limit "
                                       f"of {self.max_input_bytes} bytes")
-            msg = wire.decode(payload.to_bytes(), expected=Odometry2D if kind == "odom" else _SCAN_TYPES)
-            if robot is None:
+            data = payload.to_bytes()
+            if robot is None:  # only a valid message makes a robot: decode it here, once
+                msg = wire.decode(data, expected=Odometry2D if kind == "odom" else _SCAN_TYPES)
                 robot = self._get_or_create(parsed.robot)
                 robot.note_received(kind)
-            robot.submit(kind, msg, key, parsed.sensor)
+            unread = msg is None
+            robot.submit(kind, data if unread else msg, key, parsed.sensor)
         except (ProtoError, ZenlocError) as exc:
-            self._refuse(robot, name, kind, key, exc, seq=getattr(msg, "seq", None))
-            if kind == "scan" and isinstance(msg, _SCAN_TYPES) and name is not None:
-                self._ack(name, msg, accepted=False, processing_ms=0.0)
+            if unread:  # refused by the queue, before anything read it
+                self._refuse_unread(robot, name, kind, key, data, exc)
+            else:
+                self._refuse(robot, name, kind, key, exc, seq=getattr(msg, "seq", None))
+                if kind == "scan" and isinstance(msg, _SCAN_TYPES) and name is not None:
+                    self._ack(name, msg, accepted=False, processing_ms=0.0)
+
+    def _refuse_unread(self, robot: Optional[_Robot], name: Optional[str], kind: Optional[str], key: str,
+                       payload, exc: BaseException) -> None:
+        """Refuse an input without decoding it (a queue full, a shutdown): its seq and stamp come
+        from its header, so the sender still learns which scan was refused. Never blocks: this
+        runs on the input thread every robot shares."""
+        if isinstance(payload, bytes):
+            _, seq, stamp = wire.peek(payload)
+        else:
+            seq, stamp = getattr(payload, "seq", None), payload.stamp
+        self._refuse(robot, name, kind, key, exc, seq=seq)
+        if kind == "scan" and name is not None and seq is not None and stamp is not None and stamp > 0:
+            self._ack(name, _Unread(seq, stamp), accepted=False, processing_ms=0.0, block=False)
 
     def _refuse(self, robot: Optional[_Robot], name: Optional[str], kind: Optional[str], key: str,
                 exc: BaseException, *, seq: Optional[int] = None) -> None:
@@ -845,17 +890,20 @@ class ZenlocService:
         except Exception:
             log.debug("could not publish error reply", exc_info=True)
 
-    def _ack(self, name: str, msg: LaserScan2D, *, accepted: bool, processing_ms: float,
-             pose: Optional[PoseEstimate2D] = None) -> None:
-        ack = ScanAck(seq=msg.seq, stamp=msg.stamp, accepted=accepted, pose=pose,
-                      processing_ms=max(0.0, float(processing_ms)))
+    def _ack(self, name: str, msg, *, accepted: bool, processing_ms: float,
+             pose: Optional[PoseEstimate2D] = None, block: bool = True) -> None:
+        """ScanAck for ``msg`` (anything with seq and stamp). ``block=False``: drop it rather than
+        wait when the robot does not read its acks (the caller is the shared input thread)."""
         with self._lock:
             robot = self._robots.get(name)
         try:
-            if robot is not None:
-                robot.ack_pub.put(wire.encode(ack))
+            data = wire.encode(ScanAck(seq=msg.seq, stamp=msg.stamp, accepted=accepted, pose=pose,
+                                       processing_ms=max(0.0, float(processing_ms))))
+            if robot is not None and block:
+                robot.ack_pub.put(data)
             else:
-                self.session.put(keys.ack(name), wire.encode(ack))
+                self.session.put(keys.ack(name), data, congestion_control=zenoh.CongestionControl.BLOCK
+                                 if block else zenoh.CongestionControl.DROP)
         except Exception:
             log.debug("could not publish ack", exc_info=True)
 

@@ -30,7 +30,7 @@ from typing import Iterator, Literal, Optional
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .access import AccessControl, acl_rules, read_users
+from .access import AccessControl, acl_rules, rate_limits, read_users
 from .errors import DataError, ServiceUnavailable
 
 __all__ = [
@@ -91,6 +91,9 @@ class ZenohSettings(BaseModel):
     access: Optional[AccessControl] = Field(
         None, description="access-control rules this session enforces on the sessions connected to it "
         "(needs users_file: the rules are per account)")
+    max_input_rate: Optional[float] = Field(
+        None, gt=0, description="messages per second each connected session may send on a robot's odom "
+        "and on its scan keys (the excess is dropped here, before the service): a flood guard for routers")
 
     @field_validator("listen", "connect")
     @classmethod
@@ -157,6 +160,8 @@ def config_entries(settings: ZenohSettings) -> dict[str, object]:
             out[f"{link}/listen_private_key"] = _existing(tls.private_key, "TLS key")
     if settings.access is not None:
         out["access_control"] = acl_rules(settings.access)
+    if settings.max_input_rate is not None:
+        out["downsampling"] = rate_limits(settings.max_input_rate)
     return out
 
 

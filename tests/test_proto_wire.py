@@ -343,3 +343,18 @@ def test_fuzz_header_json_values():
         field = rng.choice(list(header))
         header[field] = rng.choice(values)
         _check(frame(type_id, header, payload))
+
+
+def test_peek_reads_type_seq_and_stamp_from_the_header_alone():
+    from proto import wire
+    from proto.models import LaserScan2D, Odometry2D
+
+    scan = LaserScan2D(stamp=12.5, seq=7, angle_min=-1.0, angle_increment=0.01, range_min=0.1, range_max=20.0,
+                       ranges=np.ones(100, np.float32))
+    data = wire.encode(scan)
+    assert wire.peek(data) == (LaserScan2D, 7, 12.5)
+    # the arrays are never looked at: a frame truncated inside them still peeks
+    assert wire.peek(data[: len(data) - 50]) == (LaserScan2D, 7, 12.5)
+    assert wire.peek(wire.encode(Odometry2D(stamp=3.0, x=0.0, y=0.0, theta=0.0))) == (Odometry2D, None, 3.0)
+    for junk in (b"", b"ZL", b"xx" + data[2:], data[:12], bytes(64), b"ZL\x01\x02\xff\xff\xff\x7f{"):
+        assert wire.peek(junk) == (None, None, None)

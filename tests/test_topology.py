@@ -157,3 +157,31 @@ def _odom_received(session, robot: str) -> int:
         return query_one(session, keys.robot_status(robot), RobotStatus, 2).odom_received
     except Exception:
         return 0
+
+
+def test_router_rate_limit_caps_a_flood_per_robot_session():
+    """`zenloc router --max-rate`: a robot flooding its odometry key loses the excess at the
+    router; another robot sending at a sane rate through the same router loses nothing."""
+    from service.router import router_settings
+    from service.server import ZenlocService
+    from tests.test_service_support import BLOCK, odom
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    client = ZenohSettings(mode="client", connect=[endpoint])
+    with open_session(router_settings([endpoint], max_input_rate=50.0)), \
+            ZenlocService(client, workers="thread", max_queue=100_000) as service, \
+            open_session(client) as flood, open_session(client) as calm:
+        wait_for_service(calm, 20)
+        t0 = time.monotonic()
+        sent = 0
+        for i in range(50):  # calm: 20 Hz for 2.5 s; flood: as fast as the router takes it
+            calm.put(keys.odom("calm"), wire.encode(odom(i)), congestion_control=BLOCK)
+            while time.monotonic() < t0 + 0.05 * (i + 1):
+                flood.put(keys.odom("flood"), wire.encode(odom(sent, dt=1e-4)), congestion_control=BLOCK)
+                sent += 1
+        elapsed = time.monotonic() - t0
+        assert wait_until(lambda: "calm" in service.robots and service.robot_status("calm").odom_received == 50, 10)
+        time.sleep(0.3)
+        got = service.robot_status("flood").odom_received
+        assert 1 <= got <= 50 * (elapsed + 1) + 10, (got, elapsed)
+        assert sent > 5 * got, (sent, got)
