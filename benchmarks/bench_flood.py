@@ -9,7 +9,8 @@ small: small scans to a robot whose pipeline is slow (50 ms) with a queue of 4, 
 big:   4 MB sweeps whose stamp lies before their last scanline, refused as invalid.
 
 --router-rate HZ puts a ``zenloc router --max-rate HZ`` between the robots and the service
-(all three as its clients), as a deployment would.
+(all three as its clients), as a deployment would; --service-rate HZ sets ``zenloc serve
+--max-rate HZ`` with the robots connected to the service directly.
 """
 
 from __future__ import annotations
@@ -67,10 +68,12 @@ def flooder(endpoint: str, kind: str, seconds: float) -> None:
     print(f"{n} {len(payloads[0])}", flush=True)
 
 
-def measure(flood: str | None, seconds: float, router_rate: float | None = None) -> dict:
+def measure(flood: str | None, seconds: float, router_rate: float | None = None,
+            service_rate: float | None = None) -> dict:
     with contextlib.ExitStack() as stack:
         if router_rate is None:
             ss, cs = loopback_pair()
+            ss = ss.model_copy(update={"max_input_rate": service_rate})
         else:
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             stack.enter_context(open_session(router_settings([endpoint], max_input_rate=router_rate)))
@@ -138,11 +141,12 @@ def main() -> None:
     ap.add_argument("--flood", nargs="+", default=["small", "big"], choices=["small", "big"])
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--router-rate", type=float, default=None, help="through a router with this --max-rate")
+    ap.add_argument("--service-rate", type=float, default=None, help="direct, the service with this --max-rate")
     args = ap.parse_args()
     print("| flood | flood rate | input thread busy | good: poses | odom -> pose p50 / p99 / max (ms) |")
     print("|---|---|---|---|---|")
     for flood in [None, *args.flood]:
-        r = measure(flood, args.seconds, args.router_rate)
+        r = measure(flood, args.seconds, args.router_rate, args.service_rate)
         rate = "-" if flood is None else (f"{r['flood_msgs'] / (args.seconds + 1.5):,.0f} msg/s of "
                                           f"{r['flood_bytes'] / 1e3:,.0f} kB")
         print(f"| {flood or 'none'} | {rate} | {r['busy'] * 100:.0f} % ({r['input_us']:.0f} us per input) | "

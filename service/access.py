@@ -132,10 +132,12 @@ def acl_rules(access: AccessControl) -> dict:
 
 
 def rate_limits(max_rate: float) -> list[dict]:
-    """zenoh's ``downsampling`` section: at most ``max_rate`` messages per second on each robot's
-    input keys, counted per connected session (one robot's flood never uses another's share).
-    The excess is dropped by zenoh before it reaches the service - silently, so set it above
-    what any real sensor sends (the service answers everything that does reach it)."""
+    """zenoh's ``downsampling`` section: on each connected session, a message on a robot's odom
+    (or scan) key that comes sooner than ``1 / max_rate`` s after the previous one passed is
+    dropped - an interval, not a budget, so a burst is thinned too. zenoh drops it before the
+    service sees it, silently: set the rate above what any sensor sends, bursts included (the
+    service answers everything that does reach it). One flooding session then costs the
+    service at most ``max_rate`` messages per second per key pattern."""
     p = keys.PREFIX
     return [{"id": "robot-inputs", "flows": ["ingress"], "messages": ["put"],
              "rules": [{"key_expr": f"{p}/*/odom", "freq": float(max_rate)},

@@ -413,6 +413,9 @@ def _client_settings(connect: Optional[list[str]], user: Optional[str], password
 # --------------------------------------------------------------------------- commands
 
 
+MAX_RATE_HELP = ("flood guard (zenoh downsampling): a robot session's odom or scan message that comes sooner "
+                 "than 1/HZ after its previous one is dropped before the service sees it, silently; set it above "
+                 "any sensor's rate and burst (off by default)")
 MATCHER_HELP = "2D scan matcher: icp, cox, ccf, idc or combined (overrides the config's pipeline.laser.matcher)"
 
 
@@ -442,6 +445,7 @@ def serve(
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="certificate (PEM) for tls/ listeners"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
+    max_rate: Optional[float] = typer.Option(None, "--max-rate", help=MAX_RATE_HELP),
     log_level: str = typer.Option("INFO", "--log-level"),
 ) -> None:
     """Run the localization service until Ctrl-C or SIGTERM."""
@@ -462,6 +466,8 @@ def serve(
         if scouting is not None:
             z["multicast_scouting"] = scouting
         z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
+        if max_rate is not None:
+            z["max_input_rate"] = max_rate
         if users is not None:
             from .access import AccessControl  # noqa: PLC0415
 
@@ -527,9 +533,7 @@ def router(
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
-    max_rate: Optional[float] = typer.Option(None, "--max-rate", help="flood guard: messages per second each "
-                                             "robot session may send on its odom and on its scan keys; the excess "
-                                             "is dropped at the router (set it above any real sensor's rate)"),
+    max_rate: Optional[float] = typer.Option(None, "--max-rate", help=MAX_RATE_HELP),
     print_config: bool = typer.Option(False, "--print-config", help="print the equivalent configuration for "
                                       "zenoh's own zenohd (JSON) and exit"),
     log_level: str = typer.Option("INFO", "--log-level"),

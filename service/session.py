@@ -92,8 +92,8 @@ class ZenohSettings(BaseModel):
         None, description="access-control rules this session enforces on the sessions connected to it "
         "(needs users_file: the rules are per account)")
     max_input_rate: Optional[float] = Field(
-        None, gt=0, description="messages per second each connected session may send on a robot's odom "
-        "and on its scan keys (the excess is dropped here, before the service): a flood guard for routers")
+        None, gt=0, description="flood guard (see access.rate_limits): a connected session's odom or scan "
+        "message sooner than 1/max_input_rate s after its previous one is dropped here, silently")
 
     @field_validator("listen", "connect")
     @classmethod
