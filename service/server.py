@@ -1,18 +1,24 @@
 """The zenloc service: zenoh in, RobotPipeline per robot, zenoh out.
 
-    robots ── zenloc/<robot>/odom, zenloc/<robot>/scan/<sensor> ──► one callback subscriber:
-                                              decode, validate, enqueue (never heavy work)
+    robots ── zenloc/<robot>/odom, zenloc/<robot>/scan/<sensor> ──► one callback subscriber
+              (zenoh's input thread, shared by every robot): key, size, queue room - a known
+              robot's bytes are queued as they came; a new robot's first message is decoded
+              here (only a valid message makes a robot)
     per-robot worker thread ◄── bounded queue (odometry + scans, in arrival order)
-        │   └─ its RobotPipeline, in a child process of its own (or a thread: workers="thread")
+        │   decode, validate, order checks, then its RobotPipeline, in a child process of
+        │   its own (or a thread: workers="thread")
         ├─► zenloc/<robot>/pose    PoseEstimate2D per odometry message
+        ├─► zenloc/<robot>/tf      Transform2D map -> odom when a correction moved it
         ├─► zenloc/<robot>/ack     ScanAck per scan (accepted or not: replay flow control)
         └─► zenloc/<robot>/errors  ErrorReply per refused input
-    queryables: zenloc/*/pose (snapshot, never waits on the worker), zenloc/*/trajectory
-    (computed by the worker between two messages), zenloc/*/status, zenloc/status
+    queryables: zenloc/*/pose (snapshot, never waits on the worker), zenloc/*/tf,
+    zenloc/*/trajectory, map, relocalize, explore, plan (computed by the worker between two
+    messages), zenloc/*/status, zenloc/status
 
 Bad input never reaches a pipeline: it is counted, logged (rate-limited) and
 answered with an ErrorReply on the robot's errors key (or only logged and
-counted when the key does not even name a valid robot).
+counted when the key does not even name a valid robot). A full queue refuses a
+message unread, answering it from its header (wire.peek).
 
 Embedding::
 
