@@ -49,7 +49,7 @@ from rich.table import Table
 
 from proto.errors import ProtoError
 
-from .errors import BadInput, DataError, ZenlocError
+from .errors import BadInput, DataError, ZenlocError, first_problem
 
 __all__ = ["app", "exit_code", "CARTOGRAPHER_PUBLISHED", "relations_within"]
 
@@ -407,7 +407,7 @@ def _client_settings(connect: Optional[list[str]], user: Optional[str], password
         return ZenohSettings(mode=mode, connect=connect or DEFAULT_CONNECT, user=user, password_file=password_file,
                              tls=TlsSettings(root_ca=tls_ca) if tls_ca is not None else None)
     except ValidationError as exc:
-        raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+        raise BadInput(f"invalid option: {first_problem(exc)}") from None
 
 
 # --------------------------------------------------------------------------- commands
@@ -486,7 +486,7 @@ def serve(
         try:
             cfg = ServiceConfig.model_validate({**cfg.model_dump(), **updates})
         except ValidationError as exc:
-            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+            raise BadInput(f"invalid option: {first_problem(exc)}") from None
 
         stop = threading.Event()
 
@@ -548,7 +548,7 @@ def router(
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
             settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate)
         except ValidationError as exc:
-            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+            raise BadInput(f"invalid option: {first_problem(exc)}") from None
         if print_config:
             from .session import config_document  # noqa: PLC0415
 
@@ -594,20 +594,15 @@ def _load_config(config: Optional[Path], matcher: Optional[str]):
         except OSError as exc:
             raise DataError(f"cannot read {config}: {exc}") from None
         except ValidationError as exc:
-            raise BadInput(f"invalid config {config}: {_first_problem(exc)}") from None
+            raise BadInput(f"invalid config {config}: {first_problem(exc)}") from None
     if matcher is not None:
         d = cfg.model_dump()
         d["pipeline"]["laser"]["matcher"] = matcher
         try:
             cfg = ServiceConfig.model_validate(d)
         except ValidationError as exc:  # the config names the matchers it knows
-            raise BadInput(f"--matcher: {_first_problem(exc)}") from None
+            raise BadInput(f"--matcher: {first_problem(exc)}") from None
     return cfg
-
-
-def _first_problem(exc: ValidationError) -> str:
-    first = exc.errors(include_url=False)[0]
-    return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"
 
 
 LOG_HELP = "CARMEN log (.clf, .gz or .bz2) or ROS bag (.bag, .db3, .mcap, or a rosbag2 directory)"
@@ -988,7 +983,7 @@ def relocalize(
         try:
             q = RelocalizeQuery(x=x, y=y, theta=theta, sigma_xy=sigma_xy, sigma_theta=sigma_theta)
         except ValidationError as exc:
-            raise BadInput(f"invalid option: {_first_problem(exc)}") from None
+            raise BadInput(f"invalid option: {first_problem(exc)}") from None
         sel = keys.relocalize(robot) + (f"?{q.to_parameters()}" if q.hint else "")
         with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             r = query_one(session, sel, RelocalizeResult2D, timeout)

@@ -47,3 +47,9 @@ class DataError(ZenlocError):
     """A log or trajectory file that cannot be read."""
     code = "data"
     exit_code = 6
+
+
+def first_problem(exc) -> str:
+    """``where: what`` of a pydantic ValidationError's first error, for one-line messages."""
+    first = exc.errors(include_url=False)[0]
+    return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"

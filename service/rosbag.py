@@ -41,7 +41,7 @@ from pydantic import ValidationError
 from proto.models import MAX_RANGE, LaserScan2D, Odometry2D, Pose2D
 
 from .carmen import CarmenLog, OdomRecord, ScanRecord
-from .errors import BadInput, DataError
+from .errors import BadInput, DataError, first_problem
 
 __all__ = ["BagStream", "is_bag", "read_bag", "read_bag_clouds", "write_ros2_bag", "write_ros1_bag",
            "write_cloud_bag", "SCAN_TYPE", "ODOM_TYPE", "CLOUD_TYPE"]
@@ -258,11 +258,6 @@ class BagStream:
         return self.messages[-1].stamp - self.messages[0].stamp if self.messages else 0.0
 
 
-def _problem(exc: ValidationError) -> str:
-    first = exc.errors()[0]
-    return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"
-
-
 def _odometry(msg) -> dict:
     p, tw = msg.pose.pose, msg.twist.twist
     cov = np.asarray(msg.pose.covariance, float).reshape(6, 6)[np.ix_([0, 1, 5], [0, 1, 5])]
@@ -317,13 +312,13 @@ def read_bag(path: str | Path, *, scan_topic: Optional[str] = None, odom_topic: 
         try:
             messages.append(Odometry2D(**o))
         except ValidationError as exc:
-            raise DataError(f"{where}: odometry message {i} cannot be used: {_problem(exc)}") from None
+            raise DataError(f"{where}: odometry message {i} cannot be used: {first_problem(exc)}") from None
     for i, msg in enumerate(raw_scans):
         try:
             messages.append(_scan(msg, i, sensor, mounts[_frame(msg.header.frame_id)],
                                   None if poses is None else poses[i]))
         except ValidationError as exc:
-            raise DataError(f"{where}: scan {i} on {scan_t} cannot be used: {_problem(exc)}") from None
+            raise DataError(f"{where}: scan {i} on {scan_t} cannot be used: {first_problem(exc)}") from None
     # time order; at equal stamps odometry first (the scan's odometry is then known)
     messages.sort(key=lambda m: (m.stamp, isinstance(m, LaserScan2D)))
     return BagStream(where, messages, scan_t, odom_t or "tf", {f: p for f, (p, _) in mounts.items()})

@@ -940,13 +940,17 @@ class ZenlocService:
                                   f"query {str(query.selector)[:200]!r}: [{exc.code}] {exc}", logging.INFO)
         self._reply_error(query, exc)
 
-    def _on_pose_query(self, query: zenoh.Query) -> None:
+    def _answer_snapshots(self, query: zenoh.Query, key_of: Callable[[str], str], parse: Callable[[zenoh.Query], object],
+                          reply_of: Callable[[_Robot, object], bytes]) -> None:
+        """Answer from each addressed robot's snapshot on zenoh's thread (never waits on a
+        worker): ``reply_of(robot, parse(query))``; a wildcard query skips robots with nothing
+        yet, a concrete one is told why."""
         try:
-            req = parse_pose_query(str(query.parameters))
-            targets, concrete = self._targets(query, keys.pose)
+            arg = parse(query)
+            targets, concrete = self._targets(query, key_of)
             for robot, key in targets:
                 try:
-                    query.reply(key, robot.pose_reply(req.stamp))
+                    query.reply(key, reply_of(robot, arg))
                 except NotReady:
                     if concrete:
                         raise
@@ -955,20 +959,12 @@ class ZenlocService:
         finally:
             query.drop()
 
+    def _on_pose_query(self, query: zenoh.Query) -> None:
+        self._answer_snapshots(query, keys.pose, lambda q: parse_pose_query(str(q.parameters)).stamp,
+                               _Robot.pose_reply)
+
     def _on_tf_query(self, query: zenoh.Query) -> None:
-        try:
-            _check_no_parameters(query)
-            targets, concrete = self._targets(query, keys.tf)
-            for robot, key in targets:
-                try:
-                    query.reply(key, robot.tf_reply())
-                except NotReady:
-                    if concrete:
-                        raise
-        except Exception as exc:
-            self._query_failed(query, exc)
-        finally:
-            query.drop()
+        self._answer_snapshots(query, keys.tf, _check_no_parameters, lambda robot, _: robot.tf_reply())
 
     def _on_trajectory_query(self, query: zenoh.Query) -> None:
         targets = self._worker_targets(query, keys.trajectory)

@@ -185,3 +185,27 @@ def test_router_rate_limit_caps_a_flood_per_robot_session():
         got = service.robot_status("flood").odom_received
         assert 1 <= got <= 50 * (elapsed + 1) + 10, (got, elapsed)
         assert sent > 5 * got, (sent, got)
+
+
+def test_robots_connecting_to_the_service_directly_get_the_same_rules(tmp_path):
+    """`zenloc serve --users FILE`: no router, the service's own session logs robots in and
+    enforces the per-robot rules."""
+    from service.access import AccessControl
+    from service.server import ZenlocService
+    from tests.test_service_support import BLOCK, odom
+
+    users = tmp_path / "users.txt"
+    users.write_text("zenloc:s\nr1:p1\nr2:p2\n")
+    (tmp_path / "r1.pw").write_text("p1\n")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    served = ZenohSettings(listen=[endpoint], users_file=users, access=AccessControl.from_users(users))
+    r1_login = ZenohSettings(mode="client", connect=[endpoint], user="r1", password_file=tmp_path / "r1.pw")
+    with ZenlocService(served, workers="thread") as service, open_session(r1_login) as r1:
+        assert not _can_open(ZenohSettings(mode="client", connect=[endpoint]))
+        wait_for_service(r1, 10)
+        r1.put(keys.odom("r2"), wire.encode(odom(0)), congestion_control=BLOCK)
+        r1.put(keys.odom("r1"), wire.encode(odom(0)), congestion_control=BLOCK)
+        assert wait_until(lambda: "r1" in service.robots, 5)
+        assert query_one(r1, keys.pose("r1"), PoseEstimate2D, 5).source == "odometry"
+        time.sleep(0.3)
+        assert service.robots == ["r1"]
