@@ -204,6 +204,10 @@ def read_carmen(path: str | Path, max_seconds: float | None = None) -> CarmenLog
         else:
             _, amin, inc, rmax, ranges, pose, tv, rv = item
             laser, robot = tuple(pose[:3]), tuple(pose[3:6])
+        # ROS carries a scan's angles as float32 (1e-7 rad); the log's text has 1e-6 rad. Kept at
+        # float32, a log and the same log as a ROS bag are one input, bit for bit: loop decisions
+        # are thresholds, and a 1e-7 rad difference tips some of them over a long log.
+        amin, inc = float(np.float32(amin)), float(np.float32(inc))
         if not have_odom:
             records.append(OdomRecord(stamp, written, *robot, tv, rv))
         records.append(

@@ -22,7 +22,6 @@ from service.server import ZenlocService
 from service.session import loopback_pair, open_session
 
 runner = CliRunner()
-FLOAT32_ANGLE = 1e-7  # LaserScan's angles are float32 in ROS: |rounding| < 5e-8 rad at pi/2
 
 
 def invoke(*args):
@@ -58,8 +57,6 @@ def assert_same_stream(bag: list, carmen: list) -> None:
             vb = db[k]
             if k == "ranges":
                 np.testing.assert_array_equal(vb, vc)  # float32 as sent
-            elif k in ("angle_min", "angle_increment"):
-                assert vb == pytest.approx(vc, abs=FLOAT32_ANGLE)
             elif k in ("theta",):
                 assert math.remainder(vb - vc, 2 * math.pi) == pytest.approx(0, abs=1e-12)
             elif isinstance(vc, dict):  # mount, odom poses
