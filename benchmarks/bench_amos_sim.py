@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from frontends.laser2d import MATCHERS, Laser2DConfig, ideal_sensor, make_matcher  # noqa: E402
-from frontends.se2 import compose, tangent_error  # noqa: E402
+from proto.se2 import compose, tangent_error  # noqa: E402
 from tests.sim2d import AMOS_TRUTH, amos_pair, corridor, scan_points  # noqa: E402
 
 # Figure 8 of the paper: mean (mm, mm, deg) and sigma (mm, mm, deg); ccf's sigma of 0

@@ -27,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from frontends.se2 import between, compose, inverse  # noqa: E402
+from proto.se2 import between, compose, inverse  # noqa: E402
 from report import print_table  # noqa: E402
-from service.carmen import feed, read_carmen  # noqa: E402
-from service.metrics import load_relations, relation_error  # noqa: E402
-from service.pipeline import PipelineConfig, RobotPipeline  # noqa: E402
+from formats.carmen import feed, read_carmen  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
+from pipelines.mapping2d import PipelineConfig, RobotPipeline  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"
 XY, THETA = 0.20, np.radians(1.0)

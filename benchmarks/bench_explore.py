@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from report import print_table  # noqa: E402
 
 from service.server import ZenlocService  # noqa: E402
-from service.session import loopback_pair, open_session  # noqa: E402
+from client.session import loopback_pair, open_session  # noqa: E402
 from tests.explore_sim import coverage, explore  # noqa: E402
 from tests.render_tri import flat_scene  # noqa: E402
 
@@ -54,7 +54,7 @@ def save_png(path: Path, scene, run) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from graph.traversability import PALETTE
+    from maps.traversability import PALETTE
 
     g = run.grid
     cells = np.asarray(g.cells)

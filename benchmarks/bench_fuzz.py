@@ -25,9 +25,9 @@ sys.path.insert(0, str(ROOT))
 
 from report import print_table  # noqa: E402
 
-from service.carmen import read_carmen  # noqa: E402
+from formats.carmen import read_carmen  # noqa: E402
 from service.cli import relations_within  # noqa: E402
-from service.metrics import load_relations, relation_error  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
 from tests.fuzz import (Context, expected_errors_by_code, generate, run_replay, tally,  # noqa: E402
                         trajectory_difference)
 

@@ -37,8 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.report import print_table  # noqa: E402
-from graph.planning import astar, dijkstra, frontier, plan  # noqa: E402
-from graph.traversability import GridConfig, analyse  # noqa: E402
+from maps.planning import astar, dijkstra, frontier, plan  # noqa: E402
+from maps.traversability import GridConfig, analyse  # noqa: E402
 from tests.test_traversability import turntable_room  # noqa: E402
 
 ROBOT = (1.2, 1.0)

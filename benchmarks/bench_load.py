@@ -89,7 +89,7 @@ def _tree(pid: int) -> list[int]:
 def _segment(log, offset: float, seconds: float, max_gap: float = 5.0):
     """``seconds`` of the log from ``offset`` s after its start, moved past any silence longer
     than ``max_gap`` (the clinic log has 163 s and 198 s gaps: a robot replaying one would be idle)."""
-    from service.carmen import CarmenLog
+    from formats.carmen import CarmenLog
 
     t = np.array([r.stamp for r in log.records])
     gaps = np.flatnonzero(np.diff(t) > max_gap)  # a gap after record g
@@ -118,14 +118,14 @@ def robot_main(name: str, log_name: str, part: int, parts: int, seconds: float, 
                out: Path, probe_period: float) -> None:
     from proto import keys, wire
     from proto.models import Odometry2D, PoseEstimate2D, RobotStatus
-    from service.carmen import OdomRecord, read_carmen
+    from formats.carmen import OdomRecord, read_carmen
     from service.cli import relations_within
     import zenoh
 
-    from service.errors import NotReady, UnknownRobot
-    from service.metrics import MissingPoseError, load_relations, relation_error
-    from service.replay import query_one, replay_carmen, wait_for_service
-    from service.session import ZenohSettings, open_session
+    from proto.errors import NotReady, UnknownRobot
+    from evaluation.relations import MissingPoseError, load_relations, relation_error
+    from client.replay import query_one, replay_carmen, wait_for_service
+    from client.session import ZenohSettings, open_session
 
     full = read_carmen(DATA / LOGS[log_name])
     seg = _segment(full, full.duration * part / parts, seconds)
@@ -197,7 +197,7 @@ def null_service_main(endpoint: str) -> None:
     PoseEstimate2D: what a pose query costs with zenoh and this machine's scheduling alone."""
     from proto import keys, wire
     from proto.models import PoseEstimate2D
-    from service.session import ZenohSettings, open_session
+    from client.session import ZenohSettings, open_session
 
     payload = wire.encode(PoseEstimate2D(stamp=1.0, x=0.0, y=0.0, theta=0.0, covariance=np.eye(3),
                                                 source="fused"))
@@ -217,8 +217,8 @@ def control_main(endpoint: str, mode: str, seconds: float, out: Path, probe_peri
     """The robots' prober, alone in its process, against the bare queryable, for as long as they replay."""
     from proto import keys
     from proto.models import PoseEstimate2D
-    from service.replay import PoseProber, query_one
-    from service.session import ZenohSettings, open_session
+    from client.replay import PoseProber, query_one
+    from client.session import ZenohSettings, open_session
 
     with open_session(ZenohSettings(mode=mode, connect=[endpoint])) as session:
         deadline = time.monotonic() + 30
@@ -254,8 +254,8 @@ def _assignments(n: int) -> list[tuple[str, str, int, int]]:
 
 def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_period: float = 0.02,
         quiet: bool = False) -> dict:
-    from service.replay import wait_for_service
-    from service.session import ZenohSettings, free_port, open_session
+    from client.replay import wait_for_service
+    from client.session import ZenohSettings, free_port, open_session
 
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))
     port = free_port()

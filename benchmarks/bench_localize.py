@@ -30,12 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from frontends.scan2d import ranges_to_points  # noqa: E402
-from frontends.se2 import between, compose, tangent_error  # noqa: E402
-from service.carmen import OdomRecord, feed, read_carmen  # noqa: E402
-from service.durable import snapshot  # noqa: E402
-from service.localization import LocalizationConfig, LocalizationPipeline  # noqa: E402
-from service.metrics import load_relations, relation_error  # noqa: E402
-from service.pipeline import RobotPipeline  # noqa: E402
+from proto.se2 import between, compose, tangent_error  # noqa: E402
+from formats.carmen import OdomRecord, feed, read_carmen  # noqa: E402
+from pipelines.durable import snapshot  # noqa: E402
+from pipelines.localization2d import LocalizationConfig, LocalizationPipeline  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
+from pipelines.mapping2d import RobotPipeline  # noqa: E402
 from service.store import SQLiteStore, read_map  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"

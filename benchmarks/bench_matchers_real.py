@@ -21,9 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from frontends.laser2d import MATCHERS, Laser2DConfig, make_matcher  # noqa: E402
-from service.carmen import read_carmen  # noqa: E402
-from service.metrics import load_relations  # noqa: E402
-from service.pair_eval import evaluate_matcher, relation_pairs  # noqa: E402
+from formats.carmen import read_carmen  # noqa: E402
+from evaluation.relations import load_relations  # noqa: E402
+from evaluation.pairs import evaluate_matcher, relation_pairs  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"
 SPEED_TARGET_MS = {"cox": 1.0, "ccf": 2.0, "idc": 2.0}

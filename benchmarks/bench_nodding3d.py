@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 from report import print_table  # noqa: E402
 
 from frontends.registration3d import RigidConfig, point_to_plane_rms, register_rigid  # noqa: E402
-from frontends.uos import read_uos_frames, read_uos_points, read_uos_pose  # noqa: E402
+from formats.uos import read_uos_frames, read_uos_points, read_uos_pose  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "nodding3d"
 

@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from frontends.plane_localize import PlaneLocalizer, PlaneMap  # noqa: E402
 from frontends.planes import RegionGrowConfig, segment_planes  # noqa: E402
-from frontends.se2 import tangent_to_world, wrap  # noqa: E402
+from proto.se2 import tangent_to_world, wrap  # noqa: E402
 from frontends.spin_geometry import from_message  # noqa: E402
 from frontends.voxel_features import voxel_features  # noqa: E402
 from tests.sim3d import FLAT_ROOMS, SpinLaser, flat, footprint_clearance, simulate_sweep, tour, trajectory  # noqa: E402

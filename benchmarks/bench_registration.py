@@ -38,7 +38,7 @@ from report import print_table  # noqa: E402
 
 from frontends.cloud_clean import remove_outliers  # noqa: E402
 from frontends.registration3d import ZLockConfig, project_se2, register_gicp, register_zlock, se2_matrix  # noqa: E402
-from frontends.se2 import between, tangent_error  # noqa: E402
+from proto.se2 import between, tangent_error  # noqa: E402
 from tests.test_registration_zlock import (BUNNY_PAIRS, errors, odometry_guess, pose_difference,  # noqa: E402
                                            read_bunny, read_conf, room_pair, turntable_guess)
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from frontends.se2 import between, compose, wrap  # noqa: E402
+from proto.se2 import between, compose, wrap  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 CACHE = Path("/tmp")
@@ -37,8 +37,8 @@ def build_map(log_name: str, seconds: float | None = None, rebuild: bool = False
     if path.exists() and not rebuild:
         z = np.load(path)
         return _unpack(z)
-    from service.carmen import feed, read_carmen
-    from service.pipeline import RobotPipeline
+    from formats.carmen import feed, read_carmen
+    from pipelines.mapping2d import RobotPipeline
     log = read_carmen(DATA / f"{log_name}.clf.bz2", max_seconds=seconds)
     pipe = RobotPipeline("reloc")
     scan_pts, is_kf = [], []

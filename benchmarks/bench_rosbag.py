@@ -19,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data" / "carmen"
 
-from service.metrics import load_relations, relation_error  # noqa: E402
-from service.trajectory_io import read_tum  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
+from formats.trajectories import read_tum  # noqa: E402
 
 
 def _zenloc(*args: str) -> None:

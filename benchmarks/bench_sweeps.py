@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from report import print_table  # noqa: E402
 
-from frontends.se2 import between, wrap  # noqa: E402
+from proto.se2 import between, wrap  # noqa: E402
 from frontends.spin_geometry import from_message  # noqa: E402
 from frontends.sweep3d import SweepFrontend  # noqa: E402
 from proto.models import Odometry2D  # noqa: E402
@@ -100,7 +100,7 @@ def ate(drive: Drive, stamps: np.ndarray, poses: np.ndarray) -> tuple[float, flo
 
 
 def pipeline_figures(drive: Drive) -> dict:
-    from service.sweep_pipeline import SweepPipeline
+    from pipelines.sweeps import SweepPipeline
 
     pipe = SweepPipeline("sim")
     t0 = time.perf_counter()
@@ -118,9 +118,9 @@ def pipeline_figures(drive: Drive) -> dict:
 
 
 def service_figures(drive: Drive) -> dict:
-    from service.replay import replay_messages
+    from client.replay import replay_messages
     from service.server import ZenlocService
-    from service.session import loopback_pair, open_session
+    from client.session import loopback_pair, open_session
 
     service_settings, robot_settings = loopback_pair()
     with ZenlocService(service_settings) as service, open_session(robot_settings) as session:

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from service.carmen import feed, read_carmen  # noqa: E402
-from service.metrics import load_relations, relation_error  # noqa: E402
-from service.pipeline import RobotPipeline  # noqa: E402
+from formats.carmen import feed, read_carmen  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
+from pipelines.mapping2d import RobotPipeline  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 
@@ -27,7 +27,7 @@ ap.add_argument("--batch-check", action="store_true",
 args = ap.parse_args()
 log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
 rel = load_relations(DATA / f"{args.log}.relations")
-from service.pipeline import PipelineConfig  # noqa: E402
+from pipelines.mapping2d import PipelineConfig  # noqa: E402
 import json as _json  # noqa: E402
 pipe = RobotPipeline("bench", PipelineConfig(**_json.loads(args.config)))
 written = []

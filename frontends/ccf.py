@@ -27,10 +27,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy import fft as sfft
 
-from .cox import SegmentModel
-from .lines import LineConfig, Lines, concat_lines, extract_lines, transform_lines
-from .matching import MatchNoise, MatchResult, UNINFORMATIVE, failed_match, hessian_covariance, is_degenerate, tangent_covariance
-from .se2 import rotate_vectors, transform_points, wrap
+from frontends.cox import SegmentModel
+from frontends.lines import LineConfig, Lines, concat_lines, extract_lines, transform_lines
+from frontends.matching import MatchNoise, MatchResult, UNINFORMATIVE, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from proto.se2 import rotate_vectors, transform_points, wrap
 
 
 class CCFConfig(BaseModel):

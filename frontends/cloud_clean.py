@@ -14,7 +14,7 @@ __all__ = ["remove_outliers", "floor_snap", "voxel_down"]
 
 
 def _cloud(points: np.ndarray):
-    import open3d as o3d   # only here: importing frontends stays light
+    import open3d as o3d  # only here: importing frontends stays light
 
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float).reshape(-1, 3)))
 

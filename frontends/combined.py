@@ -15,11 +15,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .cox import ExtendedCox, SegmentModel
-from .idc import ExtendedIDC, IDCReference
-from .lines import Lines, extract_lines
-from .matching import MatchResult
-from .reduce import ReducedScan
+from frontends.cox import ExtendedCox, SegmentModel
+from frontends.idc import ExtendedIDC, IDCReference
+from frontends.lines import Lines, extract_lines
+from frontends.matching import MatchResult
+from frontends.reduce import ReducedScan
 
 
 class CombinedConfig(BaseModel):

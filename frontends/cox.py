@@ -22,9 +22,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.special import ndtri
 
-from .lines import LineConfig, Lines, concat_lines, extract_lines, line_filter, transform_lines
-from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
-from .se2 import wrap
+from frontends.lines import LineConfig, Lines, concat_lines, extract_lines, line_filter, transform_lines
+from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from proto.se2 import wrap
 
 
 class CoxConfig(BaseModel):

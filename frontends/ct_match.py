@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .voxel_features import voxel_features
+from frontends.voxel_features import voxel_features
 
 __all__ = ["CTMatchConfig", "CTMatchResult", "TimedCloud", "match_sweeps", "se2_to_matrix", "matrix_to_se2",
            "transform_lines"]

@@ -14,9 +14,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
-from .scan2d import ScanPoints, make_scan_points
-from .se2 import rotate_vectors, transform_points, wrap
+from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from frontends.scan2d import ScanPoints, make_scan_points
+from proto.se2 import rotate_vectors, transform_points, wrap
 
 
 class ICPConfig(BaseModel):

@@ -32,10 +32,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
-from .reduce import ReducedScan, reduce_points
-from .scan2d import estimate_normals
-from .se2 import transform_points, wrap
+from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from frontends.reduce import ReducedScan, reduce_points
+from frontends.scan2d import estimate_normals
+from proto.se2 import transform_points, wrap
 
 
 class IDCConfig(BaseModel):

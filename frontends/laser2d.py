@@ -15,16 +15,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from .ccf import CCFConfig, ExtendedCCF
-from .combined import CombinedConfig, CombinedMatcher
-from .cox import CoxConfig, ExtendedCox
-from .factors import RelativePoseFactor
-from .icp2d import ICPConfig, PointToLineICP
-from .idc import ExtendedIDC, IDCConfig
-from .matching import IDEAL_SENSOR, MatchResult
-from .projection import ProjectionConfig, projection_filter_placed
-from .scan2d import ScanPoints, make_scan_points
-from .se2 import between, compose, tangent_error, tangent_to_world, wrap
+from frontends.ccf import CCFConfig, ExtendedCCF
+from frontends.combined import CombinedConfig, CombinedMatcher
+from frontends.cox import CoxConfig, ExtendedCox
+from proto.factors import RelativePoseFactor
+from frontends.icp2d import ICPConfig, PointToLineICP
+from frontends.idc import ExtendedIDC, IDCConfig
+from frontends.matching import IDEAL_SENSOR, MatchResult
+from frontends.projection import ProjectionConfig, projection_filter_placed
+from frontends.scan2d import ScanPoints, make_scan_points
+from proto.se2 import between, compose, tangent_error, tangent_to_world, wrap
 
 
 # The 2D matchers the frontend can use (make_matcher builds them).

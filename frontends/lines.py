@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .se2 import rotate_vectors, transform_points, wrap
+from proto.se2 import rotate_vectors, transform_points, wrap
 
 
 class LineConfig(BaseModel):

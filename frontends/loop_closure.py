@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .correlative import CorrelativeConfig, CorrelativeMatcher
-from .factors import RelativePoseFactor
-from .icp2d import ICPConfig, PointToLineICP, Reference, build_reference
-from .matching import MatchResult
-from .scan2d import ScanPoints
-from .se2 import between, wrap
+from frontends.correlative import CorrelativeConfig, CorrelativeMatcher
+from proto.factors import RelativePoseFactor
+from frontends.icp2d import ICPConfig, PointToLineICP, Reference, build_reference
+from frontends.matching import MatchResult
+from frontends.scan2d import ScanPoints
+from proto.se2 import between, wrap
 
 
 class LoopConfig(BaseModel):

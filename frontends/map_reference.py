@@ -15,10 +15,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from .icp2d import ICPConfig, PointToLineICP, build_reference
-from .matching import MatchResult
-from .scan2d import ScanPoints
-from .se2 import between, compose, wrap
+from frontends.icp2d import ICPConfig, PointToLineICP, build_reference
+from frontends.matching import MatchResult
+from frontends.scan2d import ScanPoints
+from proto.se2 import between, compose, wrap
 
 
 class MapMatchConfig(BaseModel):

@@ -19,7 +19,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .se2 import tangent_to_world
+from proto.se2 import tangent_to_world
 
 # What a match that says nothing reports: metres and radians far beyond any room.
 UNINFORMATIVE = np.diag([1e2, 1e2, 1e1])

@@ -59,9 +59,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .matching import UNINFORMATIVE, tangent_covariance
-from .planes import Plane
-from .se2 import wrap
+from frontends.matching import UNINFORMATIVE, tangent_covariance
+from frontends.planes import Plane
+from proto.se2 import wrap
 
 __all__ = ["PlaneMapConfig", "PlaneMap", "PlaneLocalizerConfig", "PlaneLocalizer", "PlaneLocalizeResult",
            "place_plane", "merge_planes", "plane_from_face"]

@@ -42,7 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .voxel_features import VoxelFeatures, pack_keys, voxel_keys
+from frontends.voxel_features import VoxelFeatures, pack_keys, voxel_keys
 
 __all__ = ["Plane", "PlaneSegmentation", "RegionGrowConfig", "segment_planes", "ransac_planes",
            "plane_from_points", "PlaneQuality", "plane_quality", "coplanar_surfaces", "neighbour_lookup"]

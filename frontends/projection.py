@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .scan2d import estimate_normals
-from .se2 import between, inverse, transform_points
+from frontends.scan2d import estimate_normals
+from proto.se2 import between, inverse, transform_points
 
 
 class ProjectionConfig(BaseModel):

@@ -15,9 +15,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .ct_match import CTMatchConfig, CTMatchResult, TimedCloud, match_sweeps
-from .factors import RelativePoseFactor
-from .se2 import adjoint, between, compose, inverse, tangent_to_world, wrap
+from frontends.ct_match import CTMatchConfig, CTMatchResult, TimedCloud, match_sweeps
+from proto.factors import RelativePoseFactor
+from proto.se2 import adjoint, between, compose, inverse, tangent_to_world, wrap
 
 __all__ = ["RigidConfig", "RigidResult", "register_rigid", "point_to_plane_rms", "register_gicp",
            "OdometryNoise", "ZLockConfig", "ZLockResult", "register_zlock", "project_se2", "se2_matrix",
@@ -54,7 +54,7 @@ def register_rigid(a: np.ndarray, b: np.ndarray, guess: np.ndarray, config: Rigi
     T = m.relative if m.pairs else np.asarray(guess, float)
     fitness = rmse = float("nan")
     if cfg.refine:
-        import open3d as o3d   # only here: the surfel stage needs no open3d
+        import open3d as o3d  # only here: the surfel stage needs no open3d
 
         reg = o3d.pipelines.registration
         pa, pb = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(p, float))) for p in (a, b))

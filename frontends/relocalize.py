@@ -41,10 +41,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import distance_transform_edt
 
-from .icp2d import ICPConfig, PointToLineICP, Reference
-from .matching import UNINFORMATIVE, MatchResult
-from .scan2d import ScanPoints, make_scan_points
-from .se2 import rotate_vectors, transform_points, wrap
+from frontends.icp2d import ICPConfig, PointToLineICP, Reference
+from frontends.matching import UNINFORMATIVE, MatchResult
+from frontends.scan2d import ScanPoints, make_scan_points
+from proto.se2 import rotate_vectors, transform_points, wrap
 
 
 class RelocalizerConfig(BaseModel):

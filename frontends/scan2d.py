@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .se2 import transform_points
+from proto.se2 import transform_points
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,10 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .ct_match import CTMatchConfig, CTMatchResult, TimedCloud, match_sweeps, matrix_to_se2, se2_to_matrix
-from .factors import RelativePoseFactor
-from .laser2d import odometry_covariance
-from .se2 import between
+from frontends.ct_match import CTMatchConfig, CTMatchResult, TimedCloud, match_sweeps, matrix_to_se2, se2_to_matrix
+from proto.factors import RelativePoseFactor
+from frontends.laser2d import odometry_covariance
+from proto.se2 import between
 
 __all__ = ["Sweep3DConfig", "SweepResult", "SweepFrontend", "deskew"]
 

@@ -14,7 +14,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.se2 import between, compose, tangent_to_world, wrap
+from proto.se2 import between, compose, tangent_to_world, wrap
 
 
 class FuserConfig(BaseModel):

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.se2 import between, compose, inverse
+from proto.se2 import between, compose, inverse
 
 
 class LoopSearchConfig(BaseModel):

@@ -13,8 +13,8 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.factors import RelativePoseFactor
-from frontends.se2 import adjoint, between, compose, inverse
+from proto.factors import RelativePoseFactor
+from proto.se2 import adjoint, between, compose, inverse
 
 
 class GraphConfig(BaseModel):

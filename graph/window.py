@@ -17,9 +17,9 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.se2 import adjoint, compose, tangent_error, wrap
+from proto.se2 import adjoint, compose, tangent_error, wrap
 
-from .pose_graph import bounded_covariance, noise_model
+from graph.pose_graph import bounded_covariance, noise_model
 
 
 class WindowConfig(BaseModel):

@@ -10,8 +10,8 @@ Depends only on the standard library, numpy and pydantic, so any client can
 use it without pulling in zenoh, gtsam or scipy.
 """
 
-from . import keys
-from .errors import (
+from proto import keys
+from proto.errors import (
     DecodeError,
     EncodeError,
     InvalidKey,
@@ -20,8 +20,8 @@ from .errors import (
     ProtoError,
     ValidationFailed,
 )
-from .keys import ParsedKey
-from .models import (
+from proto.keys import ParsedKey
+from proto.models import (
     KNOWN_ERROR_CODES,
     MAX_BEAMS,
     MAX_SWEEP_LINES,
@@ -56,8 +56,8 @@ from .models import (
     parse_pose_query,
     parse_relocalize_query,
 )
-from .names import validate_name
-from .wire import MAX_MESSAGE_BYTES, TYPE_IDS, WIRE_VERSION, decode, encode
+from proto.names import validate_name
+from proto.wire import MAX_MESSAGE_BYTES, TYPE_IDS, WIRE_VERSION, decode, encode
 
 __all__ = [
     "keys",

@@ -1,13 +1,34 @@
-"""Exceptions raised by the wire contract.
+"""zenloc's one exception hierarchy: every error has a stable wire ``code`` and a CLI ``exit_code``.
 
-All derive from ProtoError (itself a ValueError), so a service loop can catch
-one type for "the peer sent us something bad" and still tell causes apart via
-the stable ``code`` attribute, which is what goes into ErrorReply.code.
+    ZenlocError                    internal       1   a bug, or a pipeline that died
+    ├── InternalError              internal       1
+    ├── BadInput                   validation     2   a message or request that cannot be taken
+    │   ├── ProtoError             proto          2   it breaks the wire contract (also a ValueError)
+    │   │   ├── DecodeError        decode             not a well-formed zenloc frame
+    │   │   │   └── MessageTooLarge oversized
+    │   │   ├── EncodeError        encode
+    │   │   ├── ValidationFailed   validation         fields break the model's constraints
+    │   │   ├── InvalidName        invalid_name
+    │   │   └── InvalidKey         invalid_key
+    │   ├── TimeBackwards          time_backwards
+    │   ├── StampJump              stamp_jump
+    │   └── UnknownRobot           unknown_robot
+    ├── Backpressure               backpressure   3
+    ├── NotReady                   not_ready      4   a query with no answer yet
+    ├── ServiceUnavailable         unavailable    5   no service, no session
+    └── DataError                  data           6   a file that cannot be read or written
+
+``error_class(code)`` maps a code back to its class (the most general class that carries
+it), so a client raises what the service refused with; ``KNOWN_ERROR_CODES`` lists the
+codes. The wire model ``ErrorReply`` carries ``code`` and the message.
 """
 
 from __future__ import annotations
 
 __all__ = [
+    "ZenlocError",
+    "InternalError",
+    "BadInput",
     "ProtoError",
     "DecodeError",
     "MessageTooLarge",
@@ -15,13 +36,43 @@ __all__ = [
     "ValidationFailed",
     "InvalidName",
     "InvalidKey",
+    "TimeBackwards",
+    "StampJump",
+    "UnknownRobot",
+    "Backpressure",
+    "NotReady",
+    "ServiceUnavailable",
+    "DataError",
+    "KNOWN_ERROR_CODES",
+    "error_class",
+    "first_problem",
 ]
 
 
-class ProtoError(ValueError):
-    """Base class: a message, name or key violates the contract."""
+class ZenlocError(Exception):
+    """Base class of every error zenloc raises on purpose."""
 
-    code: str = "proto"
+    code: str = "internal"
+    exit_code: int = 1
+
+
+class InternalError(ZenlocError):
+    """Something that is not the sender's fault: a bug, a pipeline process that died."""
+
+    code = "internal"
+
+
+class BadInput(ZenlocError):
+    """A message or request that cannot enter the pipeline (it never reaches the graph)."""
+
+    code = "validation"
+    exit_code = 2
+
+
+class ProtoError(BadInput, ValueError):
+    """A message, name or key violates the wire contract."""
+
+    code = "proto"
 
 
 class DecodeError(ProtoError):
@@ -79,3 +130,73 @@ class ValidationFailed(ProtoError):
         shown = "; ".join(f"{loc}: {msg}" for loc, msg in problems[:limit])
         more = f" (+{len(problems) - limit} more)" if len(problems) > limit else ""
         return cls(f"invalid {model}: {shown}{more}", problems)
+
+
+class TimeBackwards(BadInput):
+    code = "time_backwards"
+
+
+class StampJump(BadInput):
+    """A stamp too far ahead of the robot's stream: accepted, it would refuse all that follows."""
+
+    code = "stamp_jump"
+
+
+class UnknownRobot(BadInput):
+    code = "unknown_robot"
+
+
+class Backpressure(ZenlocError):
+    """A robot's queue is full (or the service has as many robots as it takes)."""
+
+    code = "backpressure"
+    exit_code = 3
+
+
+class NotReady(ZenlocError):
+    """A query that has no answer yet (no pose before the first odometry)."""
+
+    code = "not_ready"
+    exit_code = 4
+
+
+class ServiceUnavailable(ZenlocError):
+    code = "unavailable"
+    exit_code = 5
+
+
+class DataError(ZenlocError):
+    """A log, map or trajectory file that cannot be read or written."""
+
+    code = "data"
+    exit_code = 6
+
+
+def _by_code() -> dict[str, type[ZenlocError]]:
+    """Each code -> the most general class carrying it (breadth-first over the hierarchy)."""
+    out: dict[str, type[ZenlocError]] = {}
+    todo: list[type] = [ZenlocError]
+    while todo:
+        cls = todo.pop(0)
+        out.setdefault(cls.code, cls)
+        todo.extend(cls.__subclasses__())
+    return out
+
+
+_BY_CODE = _by_code()
+
+#: Codes the service emits in ErrorReply.code. Documentation, not an enum: the wire field
+#: accepts any name so older clients survive new codes.
+KNOWN_ERROR_CODES: tuple[str, ...] = tuple(c for c in _BY_CODE if c != "proto")
+
+
+def error_class(code: str) -> type[ZenlocError]:
+    """The class a service error ``code`` stands for; unknown codes are ServiceUnavailable
+    (a newer service, or something between us and it)."""
+    return _BY_CODE.get(code, ServiceUnavailable)
+
+
+def first_problem(exc) -> str:
+    """``where: what`` of a pydantic ValidationError's first error, for one-line messages."""
+    first = exc.errors(include_url=False)[0]
+    return f"{'.'.join(str(p) for p in first.get('loc', ())) or '<root>'}: {first.get('msg')}"

@@ -30,8 +30,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-from .errors import InvalidKey, InvalidName
-from .names import validate_name
+from proto.errors import InvalidKey, InvalidName
+from proto.names import validate_name
 
 __all__ = [
     "PREFIX",

@@ -30,8 +30,8 @@ from pydantic import (
     model_validator,
 )
 
-from .errors import ValidationFailed
-from .names import validate_name
+from proto.errors import KNOWN_ERROR_CODES, ValidationFailed
+from proto.names import validate_name
 
 __all__ = [
     "MAX_BEAMS",
@@ -84,22 +84,6 @@ MAX_INT = 2**63 - 1  # keep counters representable as int64 for non-Python peers
 # at 1e18 s a float64 cannot tell two scans a microsecond apart.
 MAX_STAMP = 1e10
 
-# Codes the service emits in ErrorReply.code. Documentation, not an enum: the
-# field accepts any name so older clients survive new codes.
-KNOWN_ERROR_CODES: tuple[str, ...] = (
-    "decode",
-    "validation",
-    "invalid_key",
-    "invalid_name",
-    "time_backwards",
-    "stamp_jump",
-    "unknown_robot",
-    "backpressure",
-    "oversized",
-    "not_ready",
-    "unavailable",
-    "internal",
-)
 
 # --------------------------------------------------------------------------- scalars
 

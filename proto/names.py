@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-from .errors import InvalidName
+from proto.errors import InvalidName
 
 __all__ = ["NAME_MAX_LEN", "NAME_PATTERN", "validate_name", "is_valid_name"]
 

@@ -38,8 +38,8 @@ from typing import Any, Optional, Union
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from .errors import DecodeError, EncodeError, MessageTooLarge, ProtoError, ValidationFailed
-from .models import (
+from proto.errors import DecodeError, EncodeError, MessageTooLarge, ProtoError, ValidationFailed
+from proto.models import (
     WIRE_CONTEXT,
     ErrorReply,
     ExploreTarget,

@@ -1,6 +1,6 @@
 """``python -m service`` is the ``zenloc`` command."""
 
-from .cli import app
+from service.cli import app
 
 if __name__ == "__main__":
     app(prog_name="zenloc")

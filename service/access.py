@@ -25,7 +25,7 @@ from proto import keys
 from proto.errors import InvalidName
 from proto.names import validate_name
 
-from .errors import BadInput, DataError
+from proto.errors import BadInput, DataError
 
 __all__ = ["AccessControl", "read_users", "acl_rules", "rate_limits"]
 

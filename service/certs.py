@@ -14,7 +14,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import BadInput, DataError
+from proto.errors import BadInput, DataError
 
 __all__ = ["Certificates", "make_certificates"]
 

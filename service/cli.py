@@ -49,7 +49,7 @@ from rich.table import Table
 
 from proto.errors import ProtoError
 
-from .errors import BadInput, DataError, ZenlocError, first_problem
+from proto.errors import BadInput, DataError, ZenlocError, first_problem
 
 __all__ = ["app", "exit_code", "CARTOGRAPHER_PUBLISHED", "relations_within"]
 
@@ -84,10 +84,10 @@ def exit_code(exc: BaseException) -> tuple[int, str]:
     """(exit code, one-line message) for any exception: the one place errors map to codes."""
     import zenoh  # noqa: PLC0415 (keep `zenloc eval` light)
 
+    if isinstance(exc, ProtoError):
+        return exc.exit_code, f"[{exc.code}] {exc}"
     if isinstance(exc, ZenlocError):
         return exc.exit_code, str(exc) or type(exc).__name__
-    if isinstance(exc, ProtoError):
-        return EXIT_BAD_INPUT, f"[{exc.code}] {exc}"
     if isinstance(exc, ValidationError):
         first = exc.errors(include_url=False)[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or exc.title
@@ -147,7 +147,7 @@ def _need_file(path: Path, what: str) -> Path:
 
 
 def _read_log(path: Path, seconds: Optional[float]):
-    from .carmen import read_carmen  # noqa: PLC0415
+    from formats.carmen import read_carmen  # noqa: PLC0415
 
     _need_file(path, "log")
     if seconds is not None and seconds <= 0:
@@ -162,7 +162,7 @@ def _read_log(path: Path, seconds: Optional[float]):
 
 
 def _read_relations(path: Path) -> np.ndarray:
-    from .metrics import load_relations  # noqa: PLC0415
+    from evaluation.relations import load_relations  # noqa: PLC0415
 
     _need_file(path, "relations file")
     try:
@@ -173,7 +173,7 @@ def _read_relations(path: Path) -> np.ndarray:
 
 def _read_trajectory(path: Path, fmt: Optional[str] = None, what: str = "trajectory") -> tuple[np.ndarray, np.ndarray]:
     """(stamps, poses) of a TUM or KITTI file (service/trajectory_io.py; KITTI rows are numbered)."""
-    from .trajectory_io import format_of, read_trajectory  # noqa: PLC0415
+    from formats.trajectories import format_of, read_trajectory  # noqa: PLC0415
 
     _need_file(path, what)
     try:
@@ -190,7 +190,7 @@ def _read_trajectory(path: Path, fmt: Optional[str] = None, what: str = "traject
 
 
 def _write_trajectory(path: Path, stamps: np.ndarray, poses: np.ndarray, fmt: Optional[str] = None) -> None:
-    from .trajectory_io import write_trajectory  # noqa: PLC0415
+    from formats.trajectories import write_trajectory  # noqa: PLC0415
 
     try:
         write_trajectory(path, stamps, poses, fmt)
@@ -200,7 +200,7 @@ def _write_trajectory(path: Path, stamps: np.ndarray, poses: np.ndarray, fmt: Op
 
 def _trajectory_format(path: Optional[Path], fmt: Optional[str]) -> Optional[str]:
     """The format --trajectory-out gets, checked before any work; None without the file."""
-    from .trajectory_io import format_of  # noqa: PLC0415
+    from formats.trajectories import format_of  # noqa: PLC0415
 
     if path is None:
         if fmt is not None:
@@ -223,7 +223,7 @@ def relations_within(relations: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 
 
 def _evaluate(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray):
-    from .metrics import MissingPoseError, relation_error  # noqa: PLC0415
+    from evaluation.relations import MissingPoseError, relation_error  # noqa: PLC0415
 
     if not len(relations):
         raise DataError("no ground-truth relation falls within the trajectory's time span")
@@ -401,7 +401,7 @@ TLS_CA_OPT = typer.Option(None, "--tls-ca", envvar="ZENLOC_TLS_CA",
 def _client_settings(connect: Optional[list[str]], user: Optional[str], password_file: Optional[Path],
                      tls_ca: Optional[Path], mode: str = "peer"):
     """Settings of a session that connects to the service (or its router), logged in if asked."""
-    from .session import DEFAULT_CONNECT, TlsSettings, ZenohSettings  # noqa: PLC0415
+    from client.session import DEFAULT_CONNECT, TlsSettings, ZenohSettings  # noqa: PLC0415
 
     try:
         return ZenohSettings(mode=mode, connect=connect or DEFAULT_CONNECT, user=user, password_file=password_file,
@@ -451,7 +451,7 @@ def serve(
     """Run the localization service until Ctrl-C or SIGTERM."""
     with _handled():
         _setup_logging(log_level, rich_output=False)
-        from .server import ServiceConfig, ZenlocService  # noqa: PLC0415
+        from service.server import ServiceConfig, ZenlocService  # noqa: PLC0415
 
         cfg = _load_config(config, matcher)
         z = cfg.zenoh.model_dump()
@@ -469,7 +469,7 @@ def serve(
         if max_rate is not None:
             z["max_input_rate"] = max_rate
         if users is not None:
-            from .access import AccessControl  # noqa: PLC0415
+            from service.access import AccessControl  # noqa: PLC0415
 
             z["users_file"] = str(users)
             z["access"] = AccessControl.from_users(users, service_user).model_dump()
@@ -541,8 +541,8 @@ def router(
     """Run the LAN's zenoh router (robots and the service connect to it as clients)."""
     with _handled():
         _setup_logging(log_level, rich_output=False)
-        from .router import router_settings, run_router  # noqa: PLC0415
-        from .session import TlsSettings  # noqa: PLC0415
+        from service.router import router_settings, run_router  # noqa: PLC0415
+        from client.session import TlsSettings  # noqa: PLC0415
 
         try:
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
@@ -550,7 +550,7 @@ def router(
         except ValidationError as exc:
             raise BadInput(f"invalid option: {first_problem(exc)}") from None
         if print_config:
-            from .session import config_document  # noqa: PLC0415
+            from client.session import config_document  # noqa: PLC0415
 
             if zenoh_config is not None:
                 raise BadInput("--print-config prints zenloc's settings only; merge --zenoh-config yourself")
@@ -574,7 +574,7 @@ def certs(
 ) -> None:
     """Make a private CA and a router certificate for zenoh TLS (needs openssl)."""
     with _handled():
-        from .certs import make_certificates  # noqa: PLC0415
+        from service.certs import make_certificates  # noqa: PLC0415
 
         c = make_certificates(directory, host, days)
         console.print(f"CA {c.ca} (give it to the service and every robot: --tls-ca)\n"
@@ -584,7 +584,7 @@ def certs(
 
 def _load_config(config: Optional[Path], matcher: Optional[str]):
     """The service config from --config FILE.json (or the defaults), with --matcher applied."""
-    from .server import ServiceConfig  # noqa: PLC0415
+    from service.server import ServiceConfig  # noqa: PLC0415
 
     cfg = ServiceConfig()
     if config is not None:
@@ -612,7 +612,7 @@ ODOM_TOPIC_OPT = typer.Option(None, "--odom-topic", help="bag: the Odometry topi
 
 
 def _need_input(path: Path) -> None:
-    from .rosbag import is_bag  # noqa: PLC0415
+    from formats.rosbag import is_bag  # noqa: PLC0415
 
     if not (is_bag(path) and path.exists()):
         _need_file(path, "log")
@@ -620,7 +620,7 @@ def _need_input(path: Path) -> None:
 
 def _read_input(path: Path, seconds: Optional[float], scan_topic: Optional[str], odom_topic: Optional[str]):
     """A CARMEN log (CarmenLog) or a ROS bag (BagStream), by what the path is."""
-    from .rosbag import is_bag, read_bag  # noqa: PLC0415
+    from formats.rosbag import is_bag, read_bag  # noqa: PLC0415
 
     if not is_bag(path):
         if scan_topic is not None or odom_topic is not None:
@@ -640,8 +640,8 @@ def _read_input(path: Path, seconds: Optional[float], scan_topic: Optional[str],
 def _replay_any(session, name: str, data, **kw):
     """replay_carmen for a log; replay_messages for a bag, with the scans' odometry poses (where
     the bag's tf gives them) as the "odometry alone" baseline."""
-    from .replay import replay_carmen, replay_messages  # noqa: PLC0415
-    from .rosbag import BagStream  # noqa: PLC0415
+    from client.replay import replay_carmen, replay_messages  # noqa: PLC0415
+    from formats.rosbag import BagStream  # noqa: PLC0415
 
     if not isinstance(data, BagStream):
         return replay_carmen(session, name, data, **kw)
@@ -680,7 +680,7 @@ def replay(
     with _handled():
         _setup_logging(log_level)
         trajectory_format = _trajectory_format(trajectory_out, trajectory_format)
-        from .session import open_session  # noqa: PLC0415
+        from client.session import open_session  # noqa: PLC0415
 
         data = _read_input(log_path, seconds, scan_topic, odom_topic)
         rel = _read_relations(relations) if relations is not None else None
@@ -726,8 +726,8 @@ def run(
     with _handled():
         _setup_logging(log_level)
         trajectory_format = _trajectory_format(trajectory_out, trajectory_format)
-        from .server import ZenlocService  # noqa: PLC0415
-        from .session import loopback_pair, open_session  # noqa: PLC0415
+        from service.server import ZenlocService  # noqa: PLC0415
+        from client.session import loopback_pair, open_session  # noqa: PLC0415
 
         _need_input(log_path)
         if relations is not None:
@@ -774,7 +774,7 @@ def convert(
 ) -> None:
     """Write a CARMEN log as a ROS bag: /scan, /odom, /tf (odom -> base_link), /tf_static (the laser)."""
     with _handled():
-        from .rosbag import read_bag, write_ros1_bag, write_ros2_bag  # noqa: PLC0415
+        from formats.rosbag import read_bag, write_ros1_bag, write_ros2_bag  # noqa: PLC0415
 
         data = _read_log(log_path, seconds)
         if out.suffix == ".bag":
@@ -809,7 +809,7 @@ def register(
 ) -> None:
     """Register SOURCE onto TARGET; print the transform (source -> target) and its covariance."""
     with _handled():
-        from .clouds import load_cloud, register_clouds  # noqa: PLC0415
+        from formats.clouds import load_cloud, register_clouds  # noqa: PLC0415
 
         try:
             start = [float(v) for v in guess.split(",")]
@@ -866,8 +866,8 @@ def status(
         from proto import keys  # noqa: PLC0415
         from proto.models import RobotStatus, ServiceStatus  # noqa: PLC0415
 
-        from .replay import query_one  # noqa: PLC0415
-        from .session import open_session  # noqa: PLC0415
+        from client.replay import query_one  # noqa: PLC0415
+        from client.session import open_session  # noqa: PLC0415
 
         with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             if robot is not None:
@@ -901,7 +901,7 @@ def map_save(
 ) -> None:
     """Write a robot's graph and keyframe scans to FILE, for `zenloc serve --map FILE`."""
     with _handled():
-        from .session import open_session  # noqa: PLC0415
+        from client.session import open_session  # noqa: PLC0415
 
         with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             data = _fetch_map(session, robot, timeout)
@@ -912,8 +912,8 @@ def _fetch_map(session, robot: str, timeout: float) -> bytes:
     from proto import keys, wire  # noqa: PLC0415
     from proto.models import ErrorReply  # noqa: PLC0415
 
-    from .errors import ServiceUnavailable  # noqa: PLC0415
-    from .replay import error_from_reply  # noqa: PLC0415
+    from proto.errors import ServiceUnavailable  # noqa: PLC0415
+    from client.replay import error_from_reply  # noqa: PLC0415
 
     for reply in session.get(keys.map(robot) + "?format=file", timeout=timeout):
         if reply.ok is None:
@@ -926,7 +926,7 @@ def _write_map(path: Path, robot: str, data: bytes) -> None:
     """Write a map file received from the service, checked whole before it replaces anything."""
     import os  # noqa: PLC0415
 
-    from .store import read_map  # noqa: PLC0415
+    from service.store import read_map  # noqa: PLC0415
 
     tmp = path.with_name(path.name + ".part")
     try:
@@ -945,7 +945,7 @@ def _write_map(path: Path, robot: str, data: bytes) -> None:
 def map_info(path: Path = typer.Argument(..., metavar="FILE")) -> None:
     """Summarize a map file."""
     with _handled():
-        from .store import read_map  # noqa: PLC0415
+        from service.store import read_map  # noqa: PLC0415
 
         m = read_map(_need_file(path, "map file"))
         kinds: dict[str, int] = {}
@@ -977,8 +977,8 @@ def relocalize(
         from proto import keys  # noqa: PLC0415
         from proto.models import RelocalizeQuery, RelocalizeResult2D  # noqa: PLC0415
 
-        from .replay import query_one  # noqa: PLC0415
-        from .session import open_session  # noqa: PLC0415
+        from client.replay import query_one  # noqa: PLC0415
+        from client.session import open_session  # noqa: PLC0415
 
         try:
             q = RelocalizeQuery(x=x, y=y, theta=theta, sigma_xy=sigma_xy, sigma_theta=sigma_theta)
@@ -993,7 +993,7 @@ def relocalize(
 
 
 # map export, graph optimize, plot: service/export_cli.py
-from .export_cli import register as _register_outputs  # noqa: E402
+from service.export_cli import register as _register_outputs  # noqa: E402
 
 _register_outputs(app, map_app)
 

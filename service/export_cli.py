@@ -13,19 +13,19 @@ from typing import Optional
 import numpy as np
 import typer
 
-from .cli import TRAJECTORY_FORMAT_HELP, _handled, _need_file, _progress, _read_trajectory, _write_trajectory, console
-from .errors import BadInput, DataError
+from service.cli import TRAJECTORY_FORMAT_HELP, _handled, _need_file, _progress, _read_trajectory, _write_trajectory, console
+from proto.errors import BadInput, DataError
 
 def _read_map(path: Path):
-    from .store import read_map  # noqa: PLC0415
+    from service.store import read_map  # noqa: PLC0415
 
     return read_map(_need_file(path, "map file"))
 
 
 def _occupancy(m, resolution: float, update):
-    from graph.occupancy import OccupancyConfig  # noqa: PLC0415
+    from maps.occupancy import OccupancyConfig  # noqa: PLC0415
 
-    from .export import map_occupancy  # noqa: PLC0415
+    from pipelines.records import map_occupancy  # noqa: PLC0415
 
     try:
         return map_occupancy(m, OccupancyConfig(resolution=resolution), progress=update)
@@ -65,7 +65,7 @@ def map_export(
             raise BadInput("nothing to export: give --png, --g2o, --tum and/or --kitti")
         from graph.g2o import write_g2o  # noqa: PLC0415
 
-        from .export import map_posegraph, map_trajectory  # noqa: PLC0415
+        from pipelines.records import map_posegraph, map_trajectory  # noqa: PLC0415
 
         m = _read_map(path)
         if not m.keyframes:
@@ -145,7 +145,7 @@ def plot(
 ) -> None:
     """Draw a trajectory, its reference and the map into one PNG."""
     with _handled():
-        from .plot import map_image_of_grid, map_image_of_png, plot_png  # noqa: PLC0415
+        from evaluation.plot import map_image_of_grid, map_image_of_png, plot_png  # noqa: PLC0415
 
         _, poses = _read_trajectory(trajectory, fmt)
         ref = _read_trajectory(reference, fmt, "reference")[1] if reference is not None else None

@@ -16,8 +16,8 @@ import threading
 from pathlib import Path
 from typing import Optional
 
-from .access import AccessControl
-from .session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
+from service.access import AccessControl
+from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
 
 __all__ = ["router_settings", "run_router"]
 

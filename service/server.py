@@ -64,15 +64,15 @@ from proto.models import (
 )
 from proto.names import is_valid_name
 
-from .errors import (Backpressure, BadInput, DataError, NotReady, ServiceUnavailable, StampJump, TimeBackwards,
-                     UnknownRobot, ZenlocError)
-from .odom_buffer import PoseHistory
-from .durable import durable_pipeline
-from .localization import LocalizationConfig, localization_pipeline
-from .pipeline import PipelineConfig, RobotPipeline
-from .store import read_map, stored_robots
-from .session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
-from .workers import LocalBackend, ProcessBackend, WorkerFailed, default_pipeline
+from proto.errors import (Backpressure, BadInput, DataError, NotReady, ServiceUnavailable, StampJump,
+    TimeBackwards, UnknownRobot, ZenlocError)
+from pipelines.history import PoseHistory
+from service.durable import durable_pipeline
+from pipelines.localization2d import LocalizationConfig, localization_pipeline
+from pipelines.mapping2d import PipelineConfig, RobotPipeline
+from service.store import read_map, stored_robots
+from client.session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
+from service.workers import LocalBackend, ProcessBackend, WorkerFailed, default_pipeline
 
 __all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
 

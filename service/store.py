@@ -17,15 +17,15 @@ import fcntl
 import json
 import os
 import sqlite3
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Protocol
 
 import numpy as np
 
-from frontends.factors import RelativePoseFactor
+from pipelines.records import KeyframeRow, ScanBatch, ScanRow, StoredMap
+from proto.factors import RelativePoseFactor
 
-from .errors import DataError, ServiceUnavailable
+from proto.errors import DataError, ServiceUnavailable
 
 FORMAT = "zenloc-map"
 FORMAT_VERSION = 1
@@ -65,56 +65,6 @@ def _blob(a) -> bytes:
 
 def _array(b: bytes, shape) -> np.ndarray:
     return np.frombuffer(b, dtype="<f8").reshape(shape).copy()
-
-
-@dataclass
-class KeyframeRow:
-    key: int
-    stamp: float
-    pose: np.ndarray
-    local_pose: np.ndarray
-    odom: np.ndarray
-    points: np.ndarray
-
-
-@dataclass
-class ScanRow:
-    stamp: float
-    anchor: int
-    relative: np.ndarray
-    local_pose: np.ndarray
-    odom: np.ndarray
-
-
-@dataclass
-class ScanBatch:
-    """What one scan added: the unit of work written in one transaction."""
-
-    scan: ScanRow
-    keyframes: list[KeyframeRow] = field(default_factory=list)
-    factors: list[RelativePoseFactor] = field(default_factory=list)
-    first_factor: int = 0                 # position of factors[0] in the graph's factor list
-    removed: list[int] = field(default_factory=list)   # positions of factors taken out
-    meta: dict[str, object] = field(default_factory=dict)
-    queued: Optional[list[RelativePoseFactor]] = None   # the whole queue, when it changed
-
-
-@dataclass
-class StoredMap:
-    robot: str
-    keyframes: list[KeyframeRow]
-    factors: list[RelativePoseFactor]
-    scans: list[ScanRow]
-    meta: dict[str, object]
-    removed: set[int] = field(default_factory=set)   # positions in factors taken out again
-    queued: list[RelativePoseFactor] = field(default_factory=list)
-
-    @property
-    def last_scan_stamp(self) -> Optional[float]:
-        return self.scans[-1].stamp if self.scans else None
-
-    def poses(self) -> np.ndarray:
-        return np.array([k.pose for k in self.keyframes]).reshape(-1, 3)
 
 
 class MapStore(Protocol):

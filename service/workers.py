@@ -10,10 +10,11 @@ from typing import Callable
 import numpy as np
 
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import tangent_to_world
+from proto.se2 import tangent_to_world
 
-from .errors import Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot, ZenlocError
-from .pipeline import PipelineConfig, RobotPipeline
+from proto.errors import (Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot,
+    ZenlocError)
+from pipelines.mapping2d import PipelineConfig, RobotPipeline
 
 log = logging.getLogger("zenloc.service")
 
@@ -61,7 +62,7 @@ class LocalBackend:
         pipeline a SweepPipeline (a robot has one sensor: the server refuses a second)."""
         from frontends.spin_geometry import from_message
 
-        from .sweep_pipeline import SweepPipeline
+        from pipelines.sweeps import SweepPipeline
 
         pipe = self._adopt(SweepPipeline, "sweeps")
         out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range),
@@ -75,7 +76,7 @@ class LocalBackend:
     def frame(self, msg):
         """One turntable frame (proto.TurntableFrame); a robot's first makes its pipeline a
         TurntablePipeline, as sweep() does."""
-        from .turntable_pipeline import TurntablePipeline
+        from pipelines.turntable import TurntablePipeline
 
         pipe = self._adopt(TurntablePipeline, "turntable frames")
         out = pipe.add_frame(msg)
@@ -138,8 +139,8 @@ class LocalBackend:
 
     def occupancy_png(self) -> bytes:
         """A 2D laser robot's occupancy grid (its keyframe scans at the graph's poses) as PNG."""
-        from .durable import snapshot
-        from .export import map_occupancy
+        from pipelines.durable import snapshot
+        from pipelines.records import map_occupancy
 
         pipe = self.pipeline
         if not isinstance(pipe, RobotPipeline):
@@ -152,7 +153,7 @@ class LocalBackend:
 
     def cloud_ply(self) -> bytes:
         """A 3D robot's world cloud (sweeps, or turntable scans) as a binary PLY."""
-        from .export import ply_bytes
+        from formats.clouds import ply_bytes
 
         pipe = self.pipeline
         if not hasattr(pipe, "world_points"):
@@ -191,7 +192,7 @@ class LocalBackend:
             path=None if path is None else _path_message(pipe, path)))
 
     def plan(self, x: float, y: float) -> bytes:
-        from graph.planning import PlanError
+        from maps.planning import PlanError
         from proto import wire
         from proto.models import Path2D, Pose2D
 
@@ -238,8 +239,8 @@ class LocalBackend:
         import tempfile
         from pathlib import Path
 
-        from .durable import snapshot
-        from .store import SQLiteStore
+        from pipelines.durable import snapshot
+        from service.store import SQLiteStore
 
         pipe = self.pipeline
         if not isinstance(pipe, RobotPipeline):

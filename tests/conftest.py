@@ -15,5 +15,5 @@ def data_dir() -> Path:
 @pytest.fixture(scope="session")
 def intel_head(data_dir):
     """The first 400 s of the real Intel Research Lab log (its first loop relations start near 360 s)."""
-    from service.carmen import read_carmen
+    from formats.carmen import read_carmen
     return read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=400)

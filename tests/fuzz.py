@@ -32,10 +32,10 @@ from proto import keys, wire
 from proto.models import (MAX_BEAMS, MAX_IMAGE_SIDE, MAX_STRIPE_ROWS, MAX_SWEEP_LINES, MAX_SWEEP_POINTS, ErrorReply,
                           LaserScan2D, LineLaserScanner, Odometry2D, Pose2D, Pose3D, PoseEstimate2D, RobotStatus,
                           ScanAck, ServiceStatus, SpinningSweep, Trajectory2D, TurntableFrame)
-from service.carmen import CarmenLog
-from service.replay import ReplayResult, query_one, query_trajectory, replay_carmen, wait_for_service
+from formats.carmen import CarmenLog
+from client.replay import ReplayResult, query_one, query_trajectory, replay_carmen, wait_for_service
 from service.server import DEFAULT_MAX_INPUT_BYTES, ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 from tests.test_proto_samples import frame_kwargs, sweep_kwargs
 from tests.test_service_badinput import _set  # a header field set by its dotted path
 from tests.test_service_support import _PREFIX, raw, reframe, room_ranges, split_frame

@@ -14,9 +14,9 @@ def intel_segment(data_dir: Path, seconds: float = SECONDS):
     """(pipeline, snapshot StoredMap, zlmap bytes) after feeding the log's first ``seconds``."""
     import tempfile
 
-    from service.carmen import feed, read_carmen
-    from service.durable import snapshot
-    from service.pipeline import RobotPipeline
+    from formats.carmen import feed, read_carmen
+    from pipelines.durable import snapshot
+    from pipelines.mapping2d import RobotPipeline
     from service.store import SQLiteStore
 
     log = read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=seconds)

@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from service.access import AccessControl, acl_rules, read_users
 from service.cli import app
-from service.errors import BadInput, DataError
-from service.session import TlsSettings, ZenohSettings, make_config
+from proto.errors import BadInput, DataError
+from client.session import TlsSettings, ZenohSettings, make_config
 
 
 def _users(tmp_path, text: str):

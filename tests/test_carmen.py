@@ -3,7 +3,7 @@ import bz2
 import numpy as np
 import pytest
 
-from service.carmen import LogFormatError, OdomRecord, ScanRecord, _repair_stamps, read_carmen
+from formats.carmen import LogFormatError, OdomRecord, ScanRecord, _repair_stamps, read_carmen
 
 pytestmark = pytest.mark.realdata
 

@@ -6,7 +6,7 @@ import pytest
 from frontends.matching import IDEAL_SENSOR
 
 from frontends.ccf import CCFConfig, ExtendedCCF
-from frontends.se2 import compose, tangent_error
+from proto.se2 import compose, tangent_error
 from tests.sim2d import sim_scan as scan
 from tests.sim2d import AMOS_ANGLES, AMOS_REFERENCE, AMOS_TRUTH, box_room, corridor
 

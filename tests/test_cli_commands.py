@@ -14,11 +14,11 @@ import zenoh
 from typer.testing import CliRunner
 
 from proto.errors import DecodeError, ValidationFailed
-from service import errors as E
+from proto import errors as E
 from frontends.laser2d import MATCHERS
 from service.cli import app, exit_code, relations_within
-from service.metrics import read_tum, write_tum
-from service.session import free_port
+from evaluation.relations import read_tum, write_tum
+from client.session import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -10,9 +10,9 @@ import pytest
 from typer.testing import CliRunner
 
 from service.cli import app
-from service.clouds import load_cloud, read_cloud, write_cloud
-from service.errors import BadInput, DataError
-from service.rosbag import write_cloud_bag
+from formats.clouds import load_cloud, read_cloud, write_cloud
+from proto.errors import BadInput, DataError
+from formats.rosbag import write_cloud_bag
 from tests.test_registration_zlock import errors, pose_difference, read_conf, room_pair
 
 runner = CliRunner()

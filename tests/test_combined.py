@@ -9,7 +9,7 @@ from frontends.idc import ExtendedIDC
 from frontends.matching import IDEAL_SENSOR
 from frontends.cox import CoxConfig
 from frontends.idc import IDCConfig
-from frontends.se2 import compose
+from proto.se2 import compose
 from tests.sim2d import AMOS_ANGLES, AMOS_TRUTH, amos_pair, scan_points
 
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import between, compose, tangent_error, tangent_to_world
-from service.carmen import OdomRecord
-from service.metrics import load_relations
-from service.pipeline import RobotPipeline
+from proto.se2 import between, compose, tangent_error, tangent_to_world
+from formats.carmen import OdomRecord
+from evaluation.relations import load_relations
+from pipelines.mapping2d import RobotPipeline
 
 pytestmark = pytest.mark.realdata
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from frontends.ct_match import CTMatchConfig, TimedCloud, match_sweeps, matrix_to_se2, se2_to_matrix, transform_lines
-from frontends.se2 import between
+from proto.se2 import between
 
 ROOM = np.array([[-3, -2.5, -0.1, 3, 2.5, 0], [-3, -2.5, 2.6, 3, 2.5, 2.7], [-3.1, -2.5, 0, -3, 2.5, 2.6],
                  [3, -2.5, 0, 3.1, 2.5, 2.6], [-3, -2.6, 0, 3, -2.5, 2.6], [-3, 2.5, 0, 3, 2.6, 2.6],

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from proto.models import KNOWN_ERROR_CODES, ErrorReply
-from service.errors import BadInput, Backpressure, NotReady, StampJump, ZenlocError
-from service.replay import error_from_reply
+from proto.errors import BadInput, Backpressure, NotReady, StampJump, ZenlocError
+from client.replay import error_from_reply
 
 
 @pytest.mark.parametrize("code", KNOWN_ERROR_CODES)

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from graph.g2o import read_g2o, yaw
 from service.cli import app
-from service.trajectory_io import read_kitti, read_tum
+from formats.trajectories import read_kitti, read_tum
 from tests.intel_segment import intel_segment, write_segment_map
 
 runner = CliRunner()
@@ -25,7 +25,7 @@ def invoke(*args):
 
 @pytest.mark.realdata
 def test_map_export_of_a_real_map(tmp_path, data_dir):
-    from service.export import map_occupancy, map_trajectory
+    from pipelines.records import map_occupancy, map_trajectory
 
     _, m, _ = intel_segment(data_dir)
     path = write_segment_map(data_dir, tmp_path / "intel.zlmap")
@@ -63,8 +63,8 @@ def test_map_export_of_a_real_map(tmp_path, data_dir):
 def test_plot_draws_the_trajectory_where_it_is(tmp_path):
     from PIL import Image
 
-    from graph.occupancy import occupancy_grid
-    from service.plot import TRAJECTORY_RGB, map_image_of_grid, plot_png
+    from maps.occupancy import occupancy_grid
+    from evaluation.plot import TRAJECTORY_RGB, map_image_of_grid, plot_png
     from tests.test_occupancy import _room_scan
 
     poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.3]])
@@ -100,9 +100,9 @@ def test_service_answers_png_for_a_2d_robot(tmp_path):
 
     from proto import keys, wire
     from proto.models import ErrorReply
-    from service.export import map_occupancy
+    from pipelines.records import map_occupancy
     from service.server import ZenlocService
-    from service.session import loopback_pair, open_session
+    from client.session import loopback_pair, open_session
     from service.store import read_map
     from tests.test_service_support import odom, scan, wait_until
 
@@ -135,9 +135,9 @@ def test_service_answers_png_for_a_2d_robot(tmp_path):
 
 def test_ply_of_sweeps_and_turntable_scans(tmp_path):
     from proto.models import parse_map_query
-    from service.clouds import read_cloud
-    from service.errors import BadInput, NotReady
-    from service.pipeline import RobotPipeline
+    from formats.clouds import read_cloud
+    from proto.errors import BadInput, NotReady
+    from pipelines.mapping2d import RobotPipeline
     from service.workers import LocalBackend
     from tests.render_tri import Camera, render_stripes, room_scene, turntable_frame
     from tests.sim3d import flat, simulate_sweep

@@ -1,6 +1,6 @@
 import numpy as np
 
-from frontends.se2 import compose, wrap
+from proto.se2 import compose, wrap
 from graph.fuser import PoseFuser
 
 

@@ -4,7 +4,7 @@ from frontends.matching import IDEAL_SENSOR
 
 from frontends.icp2d import ICPConfig, PointToLineICP, Reference
 from frontends.scan2d import make_scan_points, ranges_to_points
-from frontends.se2 import between
+from proto.se2 import between
 from tests.sim2d import box_room, cast, corridor
 
 ANGLES = np.radians(np.arange(-90, 90, 0.5))

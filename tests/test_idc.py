@@ -4,7 +4,7 @@ import pytest
 from frontends.idc import ExtendedIDC, IDCConfig
 from frontends.matching import IDEAL_SENSOR, UNINFORMATIVE
 from frontends.reduce import reduce_points
-from frontends.se2 import compose, tangent_error
+from proto.se2 import compose, tangent_error
 from tests.sim2d import AMOS_ANGLES, AMOS_TRUTH, box_room, corridor, sim_scan
 
 ANGLES = AMOS_ANGLES

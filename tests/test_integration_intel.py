@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from service.cli import relations_within
-from service.metrics import load_relations, relation_error
-from service.replay import replay_carmen
+from evaluation.relations import load_relations, relation_error
+from client.replay import replay_carmen
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 
 
 @pytest.mark.integration

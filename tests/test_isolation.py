@@ -19,9 +19,9 @@ import pytest
 
 from proto import keys, wire
 from proto.models import ErrorReply, PoseEstimate2D, Pose3D, ScanAck, SpinningSweep
-from service.pipeline import RobotPipeline
-from service.replay import PoseProber
-from service.session import ZenohSettings, open_session
+from pipelines.mapping2d import RobotPipeline
+from client.replay import PoseProber
+from client.session import ZenohSettings, open_session
 from tests.test_service_support import (  # noqa: F401 (fixture)
     BLOCK,
     Collector,

@@ -4,7 +4,7 @@ import pytest
 from frontends.laser2d import MATCHERS, Laser2DConfig, Laser2DFrontend
 from frontends.loop_closure import LoopVerifier
 from frontends.scan2d import make_scan_points, ranges_to_points
-from frontends.se2 import between, compose
+from proto.se2 import between, compose
 from tests.sim2d import AMOS_ANGLES, box_room, cast, corridor, scan_points
 
 ANGLES = np.radians(np.arange(-90, 90, 1.0))

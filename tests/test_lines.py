@@ -2,7 +2,7 @@ import numpy as np
 
 from frontends.lines import LineConfig, extract_lines, line_filter, transform_lines
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import transform_points, wrap
+from proto.se2 import transform_points, wrap
 from tests.sim2d import box_room, cast
 
 ANGLES = -np.pi + np.radians(0.5) * np.arange(720)

@@ -11,8 +11,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_localize  # noqa: E402
 
-from service.carmen import read_carmen  # noqa: E402
-from service.metrics import load_relations, relation_error  # noqa: E402
+from formats.carmen import read_carmen  # noqa: E402
+from evaluation.relations import load_relations, relation_error  # noqa: E402
 
 pytestmark = pytest.mark.realdata
 
@@ -47,9 +47,9 @@ def test_two_perturbed_passes_match_the_mapping_run(mapped):
 def test_a_start_prior_that_is_wrong_is_not_believed(mapped):
     """Odometry 6 m off with a 1 m prior: the relocalizer must not place the robot inside the prior."""
     log, path, written, poses, rel = mapped
-    from frontends.se2 import compose
-    from service.carmen import OdomRecord
-    from service.localization import LocalizationPipeline
+    from proto.se2 import compose
+    from formats.carmen import OdomRecord
+    from pipelines.localization2d import LocalizationPipeline
     from service.store import read_map
 
     pipe = LocalizationPipeline("x", read_map(path))
@@ -71,9 +71,9 @@ def test_a_kidnapped_robot_is_found_again(mapped):
     """Carried 50 s further along the log while its odometry says it stood still: the map
     matches stop agreeing, the robot knows it is lost and finds itself on the whole map."""
     log, path, written, poses, rel = mapped
-    from frontends.se2 import between, compose
-    from service.carmen import OdomRecord
-    from service.localization import LocalizationPipeline
+    from proto.se2 import between, compose
+    from formats.carmen import OdomRecord
+    from pipelines.localization2d import LocalizationPipeline
     from service.store import read_map
 
     pipe = LocalizationPipeline("k", read_map(path))

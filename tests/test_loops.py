@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from frontends.factors import RelativePoseFactor
-from frontends.se2 import between, compose
+from proto.factors import RelativePoseFactor
+from proto.se2 import between, compose
 from graph.loops import LoopConsistency, LoopSearchConfig, loop_candidates
 
 COV = np.diag([1e-4, 1e-4, 1e-5])

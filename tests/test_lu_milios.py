@@ -6,10 +6,10 @@ import pytest
 
 from frontends.loop_closure import NeighbourConfig, NeighbourMatcher
 from frontends.scan2d import make_scan_points, ranges_to_points
-from frontends.se2 import between
-from service.carmen import feed
-from service.metrics import load_relations, relation_error
-from service.pipeline import PipelineConfig, RobotPipeline
+from proto.se2 import between
+from formats.carmen import feed
+from evaluation.relations import load_relations, relation_error
+from pipelines.mapping2d import PipelineConfig, RobotPipeline
 from tests.sim2d import box_room, cast
 
 ANGLES = np.radians(np.arange(-90, 90, 1.0))

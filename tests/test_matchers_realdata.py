@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from frontends.laser2d import MATCHERS, Laser2DConfig, make_matcher
-from service.carmen import read_carmen
-from service.metrics import load_relations
-from service.pair_eval import evaluate_matcher, relation_pairs
+from formats.carmen import read_carmen
+from evaluation.relations import load_relations
+from evaluation.pairs import evaluate_matcher, relation_pairs
 
 pytestmark = pytest.mark.realdata
 CHI2_3_99 = 11.34

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from frontends.se2 import between
-from service.metrics import MissingPoseError, read_tum, relation_error, write_tum
+from proto.se2 import between
+from evaluation.relations import MissingPoseError, read_tum, relation_error, write_tum
 
 
 def _relations_from(stamps, poses, pairs):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from frontends.registration3d import point_to_plane_rms, register_rigid
-from frontends.uos import euler_matrix_3dtk, read_uos_frames, read_uos_points, read_uos_pose
+from formats.uos import euler_matrix_3dtk, read_uos_frames, read_uos_points, read_uos_pose
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from graph.occupancy import FREE, OCCUPIED, PNG_KEY, UNKNOWN, OccupancyConfig, occupancy_grid, place_scans
+from maps.occupancy import FREE, OCCUPIED, PNG_KEY, UNKNOWN, OccupancyConfig, occupancy_grid, place_scans
 from tests.intel_segment import intel_segment
 
 
@@ -65,7 +65,7 @@ def test_simulated_room_walls_free_inside_unknown_outside():
 
 @pytest.mark.realdata
 def test_intel_segment(data_dir):
-    from service.export import map_occupancy
+    from pipelines.records import map_occupancy
 
     _, m, _ = intel_segment(data_dir)
     g = map_occupancy(m)

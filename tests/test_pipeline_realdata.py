@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from frontends.scan2d import ranges_to_points
-from service.carmen import OdomRecord
-from service.errors import NotReady, TimeBackwards
-from service.metrics import load_relations, relation_error
-from service.pipeline import RobotPipeline
+from formats.carmen import OdomRecord
+from proto.errors import NotReady, TimeBackwards
+from evaluation.relations import load_relations, relation_error
+from pipelines.mapping2d import RobotPipeline
 
 pytestmark = pytest.mark.realdata
 

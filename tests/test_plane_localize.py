@@ -6,7 +6,7 @@ from pydantic import ValidationError
 
 from frontends.plane_localize import (PlaneLocalizer, PlaneLocalizerConfig, PlaneMap, PlaneMapConfig,
                                       place_plane, plane_from_face)
-from frontends.se2 import inverse, tangent_to_world, wrap
+from proto.se2 import inverse, tangent_to_world, wrap
 
 SENSOR_HEIGHT = 1.2
 MAX_RANGE = 8.0

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from graph.planning import PlanError, astar, cost_to_go, dijkstra, frontier, grid_graph, octile, plan
-from graph.traversability import GridConfig, TraversabilityGrid, analyse
+from maps.planning import PlanError, astar, cost_to_go, dijkstra, frontier, grid_graph, octile, plan
+from maps.traversability import GridConfig, TraversabilityGrid, analyse
 from tests.test_traversability import box, patch
 
 SQRT2 = math.sqrt(2)

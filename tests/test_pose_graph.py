@@ -1,8 +1,8 @@
 import gtsam
 import numpy as np
 
-from frontends.factors import RelativePoseFactor
-from frontends.se2 import between, compose
+from proto.factors import RelativePoseFactor
+from proto.se2 import between, compose
 from graph.pose_graph import PoseGraph2D
 
 
@@ -67,7 +67,7 @@ def test_bounded_covariance_keeps_factors_solvable():
 
 
 def test_relative_covariance_of_a_chain_is_its_factors_carried_along():
-    from frontends.se2 import adjoint, inverse
+    from proto.se2 import adjoint, inverse
     step, q = np.array([0.5, 0.0, 0.1]), np.diag([1e-4, 4e-4, 1e-4])
     g = PoseGraph2D()
     g.add_keyframe(0, 0.0, np.zeros(3))

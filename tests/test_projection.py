@@ -2,7 +2,7 @@ import numpy as np
 
 from frontends.projection import ProjectionConfig, projection_filter, projection_filter_placed, visible_from
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import between, transform_points
+from proto.se2 import between, transform_points
 from tests.sim2d import box_room, cast
 
 ANGLES = -np.pi + np.radians(0.5) * np.arange(720)

@@ -14,7 +14,7 @@ import pytest
 from frontends.cloud_clean import floor_snap, remove_outliers, voxel_down
 from frontends.registration3d import (OdometryNoise, ZLockConfig, odometry_covariance_se2, project_se2,
                                       register_gicp, register_zlock, se2_matrix)
-from frontends.se2 import between, compose, inverse, tangent_error, wrap
+from proto.se2 import between, compose, inverse, tangent_error, wrap
 from tests.sim3d import Scene, cast
 
 SCANNER_HEIGHT = 0.12         # m: the camera on the robot (the seed's robot is desk-toy sized)
@@ -212,7 +212,7 @@ def test_z_lock_keeps_a_tilted_table_from_tilting_the_result():
 
 
 def test_swapping_source_and_target_gives_the_inverse(pairs):
-    from frontends.se2 import adjoint
+    from proto.se2 import adjoint
 
     source, target, truth, guess = pairs[1]
     ab, ba = register_zlock(source, target, guess), register_zlock(target, source, inverse(guess))
@@ -314,7 +314,7 @@ def read_conf(path) -> dict[str, np.ndarray]:
 
 
 def read_bunny(path) -> np.ndarray:
-    import open3d as o3d   # reads the vertex element and skips range_grid (40256 vertices in bun000)
+    import open3d as o3d  # reads the vertex element and skips range_grid (40256 vertices in bun000)
 
     return np.asarray(o3d.io.read_point_cloud(str(path)).points)
 

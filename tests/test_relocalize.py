@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from frontends.relocalize import Relocalizer, RelocalizerConfig
-from frontends.se2 import wrap
+from proto.se2 import wrap
 
-from .sim2d import box_room, scan_points
+from tests.sim2d import box_room, scan_points
 
 ANGLES = -np.pi + np.radians(1.0) * np.arange(360)      # a 360-deg laser at 1 deg
 MAX_RANGE = 20.0
@@ -147,8 +147,8 @@ def test_config_is_strict():
 @pytest.mark.realdata
 def test_intel_head_relocalizes_in_its_own_map(intel_head):
     """The offline pipeline's map of Intel's first 200 s; scans that were not keyframes, no prior."""
-    from service.carmen import feed
-    from service.pipeline import RobotPipeline
+    from formats.carmen import feed
+    from pipelines.mapping2d import RobotPipeline
 
     pipe = RobotPipeline("intel")
     scans, keyframe = [], []

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from service.carmen import CarmenLog, ScanRecord, read_carmen
+from formats.carmen import CarmenLog, ScanRecord, read_carmen
 from service.cli import app
-from service.errors import BadInput, DataError
-from service.metrics import read_tum
-from service.replay import _odometry, _scan, query_trajectory, replay_carmen
-from service.rosbag import (_Writer, cloud_points, read_bag, read_bag_clouds, write_cloud_bag, write_ros1_bag,
-                            write_ros2_bag)
+from proto.errors import BadInput, DataError
+from evaluation.relations import read_tum
+from client.replay import _odometry, _scan, query_trajectory, replay_carmen
+from formats.rosbag import (_Writer, cloud_points, read_bag, read_bag_clouds, write_cloud_bag,
+    write_ros1_bag, write_ros2_bag)
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 
 runner = CliRunner()
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from frontends.se2 import between, compose, inverse, transform_points, wrap
+from proto.se2 import between, compose, inverse, transform_points, wrap
 
 
 def test_compose_inverse_between_agree():

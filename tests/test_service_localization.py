@@ -10,11 +10,11 @@ import pytest
 from proto import keys, wire
 from proto.models import ErrorReply, RelocalizeResult2D
 from service.cli import relations_within
-from service.errors import BadInput
-from service.metrics import load_relations, relation_error
-from service.replay import query_one, replay_carmen
+from proto.errors import BadInput
+from evaluation.relations import load_relations, relation_error
+from client.replay import query_one, replay_carmen
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 from service.store import read_map
 
 pytestmark = [pytest.mark.integration, pytest.mark.realdata, pytest.mark.timeout(300)]
@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.realdata, pytest.mark.timeout
 
 @pytest.fixture(scope="module")
 def intel_150(data_dir):
-    from service.carmen import read_carmen
+    from formats.carmen import read_carmen
     return read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=150)
 
 

@@ -8,15 +8,9 @@ import time
 import pytest
 from pydantic import ValidationError
 
-from service.errors import DataError, ServiceUnavailable
-from service.session import (
-    DEFAULT_SERVE_LISTEN,
-    ZenohSettings,
-    free_port,
-    loopback_pair,
-    make_config,
-    open_session,
-)
+from proto.errors import DataError, ServiceUnavailable
+from client.session import (DEFAULT_SERVE_LISTEN, ZenohSettings, free_port, loopback_pair, make_config,
+    open_session)
 
 pytestmark = pytest.mark.timeout(30)
 

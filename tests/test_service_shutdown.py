@@ -16,8 +16,8 @@ import pytest
 
 from proto import keys, wire
 from proto.models import PoseEstimate2D, ServiceStatus
-from service.replay import query_one
-from service.session import ZenohSettings, free_port, open_session
+from client.replay import query_one
+from client.session import ZenohSettings, free_port, open_session
 from tests.test_service_support import harness, odom, slow_for_some, wait_until  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,9 +33,9 @@ def test_embedding_process_exits_cleanly_with_process_workers():
     done = _python("""
         import time
         from proto import keys, wire
-        from service.replay import wait_for_service
+        from client.replay import wait_for_service
         from service.server import ZenlocService
-        from service.session import loopback_pair, open_session
+        from client.session import loopback_pair, open_session
         from tests.test_service_support import Collector, odom, scan
 
         a, b = loopback_pair()

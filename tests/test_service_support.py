@@ -19,10 +19,10 @@ import zenoh
 from proto import keys, wire
 from proto.errors import ProtoError
 from proto.models import ErrorReply, LaserScan2D, Odometry2D, Pose2D
-from service.pipeline import RobotPipeline
-from service.replay import wait_for_service
+from pipelines.mapping2d import RobotPipeline
+from client.replay import wait_for_service
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
 T0 = 1_000_000.0  # a plausible UNIX-ish stamp

@@ -7,9 +7,9 @@ import pytest
 
 from proto import keys, wire
 from proto.models import ErrorReply, Odometry2D, PoseEstimate2D, RelocalizeResult2D
-from service.replay import query_one, replay_messages
+from client.replay import query_one, replay_messages
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 from tests.sim3d import flat, simulate_drive, simulate_sweep
 from tests.test_service_support import scan, wait_until
 

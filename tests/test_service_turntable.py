@@ -8,10 +8,10 @@ import pytest
 
 from proto import keys, wire
 from proto.models import ExploreTarget, Path2D, TraversabilityMap, Trajectory2D
-from service.errors import BadInput
-from service.replay import query_one
+from proto.errors import BadInput
+from client.replay import query_one
 from service.server import ZenlocService
-from service.session import loopback_pair, open_session
+from client.session import loopback_pair, open_session
 from tests.explore_sim import SimRobot, Wheels, coverage, explore
 from tests.render_tri import flat_scene, room_scene
 

@@ -6,14 +6,15 @@ import sqlite3
 import numpy as np
 import pytest
 
-from frontends.factors import RelativePoseFactor
-from service.carmen import OdomRecord, feed
-from service.durable import durable_pipeline, snapshot
-from service.errors import DataError, ServiceUnavailable
-from service.metrics import load_relations, relation_error
-from service.pipeline import PipelineConfig
-from service.store import (KeyframeRow, ScanBatch, ScanRow, SQLiteStore, read_map, robot_store_path,
-                           stored_robots)
+from proto.factors import RelativePoseFactor
+from formats.carmen import OdomRecord, feed
+from service.durable import durable_pipeline
+from pipelines.durable import snapshot
+from proto.errors import DataError, ServiceUnavailable
+from evaluation.relations import load_relations, relation_error
+from pipelines.mapping2d import PipelineConfig
+from pipelines.records import KeyframeRow, ScanBatch, ScanRow
+from service.store import SQLiteStore, read_map, robot_store_path, stored_robots
 
 
 def _batch(i, kf=True):

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from frontends.se2 import between, wrap
+from proto.se2 import between, wrap
 from frontends.spin_geometry import from_message
 from frontends.sweep3d import SweepFrontend
 from proto.models import Odometry2D
-from service.sweep_pipeline import SweepPipeline
+from pipelines.sweeps import SweepPipeline
 from tests.sim3d import corridor, flat, open_field, simulate_drive, simulate_sweep
 
 

@@ -18,9 +18,9 @@ import pytest
 from proto import keys, wire
 from proto.models import Odometry2D, PoseEstimate2D, RobotStatus, ServiceStatus
 from service.certs import make_certificates
-from service.errors import ServiceUnavailable
-from service.replay import query_one, wait_for_service
-from service.session import TlsSettings, ZenohSettings, free_port, open_session
+from proto.errors import ServiceUnavailable
+from client.replay import query_one, wait_for_service
+from client.session import TlsSettings, ZenohSettings, free_port, open_session
 from tests.test_service_support import Collector, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from frontends.se2 import between, wrap
+from proto.se2 import between, wrap
 from graph.batch import ate_rmse
 from service.cli import app
-from service.trajectory_io import (format_of, kitti_rows, read_kitti, read_trajectory, read_tum, write_kitti,
-                                   write_trajectory, write_tum)
+from formats.trajectories import (format_of, kitti_rows, read_kitti, read_trajectory, read_tum, write_kitti,
+    write_trajectory, write_tum)
 from tests.intel_segment import intel_segment
 
 

@@ -5,8 +5,8 @@ import zlib
 import numpy as np
 import pytest
 
-from graph.planning import frontier, plan
-from graph.traversability import Cell, GridConfig, analyse
+from maps.planning import frontier, plan
+from maps.traversability import Cell, GridConfig, analyse
 
 ROBOT_RADIUS = GridConfig().robot_radius
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .trajectory_io import read_tum, write_tum  # noqa: F401  (their old home)
+from formats.trajectories import read_tum, write_tum  # noqa: F401  (their old home)
 
 
 class MissingPoseError(KeyError):

@@ -28,7 +28,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .traversability import MAX_CELLS, TraversabilityGrid, png_bytes
+from maps.traversability import MAX_CELLS, TraversabilityGrid, png_bytes
 
 UNKNOWN, FREE, OCCUPIED = -1, 0, 100              # ROS nav_msgs/OccupancyGrid values
 PNG_KEY = "zenloc:occupancy"                       # tEXt keyword of the grid's georeference

@@ -16,7 +16,7 @@ from typing import Optional
 
 import numpy as np
 
-from graph.occupancy import PNG_KEY
+from maps.occupancy import PNG_KEY
 
 TRAJECTORY_RGB = (31, 119, 180)     # matplotlib's tab:blue
 REFERENCE_RGB = (255, 127, 14)      # tab:orange

@@ -30,8 +30,8 @@ from typing import Iterator, Literal, Optional
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from .access import AccessControl, acl_rules, rate_limits, read_users
-from .errors import DataError, ServiceUnavailable
+from service.access import AccessControl, acl_rules, rate_limits, read_users
+from proto.errors import DataError, ServiceUnavailable
 
 __all__ = [
     "DEFAULT_PORT",

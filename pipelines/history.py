@@ -7,7 +7,7 @@ from collections import deque
 
 import numpy as np
 
-from frontends.se2 import wrap
+from proto.se2 import wrap
 
 
 class PoseHistory:

@@ -24,7 +24,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra as _csgraph_dijkstra
 
-from .traversability import GridConfig, TraversabilityGrid, discs, shadows
+from maps.traversability import GridConfig, TraversabilityGrid, discs, shadows
 
 SQRT2 = math.sqrt(2.0)
 _RING8 = np.ones((3, 3), bool)

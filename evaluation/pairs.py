@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from frontends.scan2d import ranges_to_points
-from frontends.se2 import between, tangent_error
+from proto.se2 import between, tangent_error
 
 
 @dataclass(frozen=True)

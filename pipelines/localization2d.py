@@ -27,13 +27,14 @@ from frontends.laser2d import Laser2DConfig, Laser2DFrontend
 from frontends.map_reference import MapMatchConfig, MapReference
 from frontends.relocalize import RelocalizeResult, Relocalizer, RelocalizerConfig
 from frontends.scan2d import make_scan_points
-from frontends.se2 import compose, inverse, tangent_error
+from proto.se2 import compose, inverse, tangent_error
 from graph.fuser import FuserConfig
 from graph.window import SlidingWindow2D, WindowConfig
 
-from .errors import NotReady
-from .pipeline import OdometryFusion, ScanOutcome
-from .store import StoredMap, read_map
+from proto.errors import NotReady
+from pipelines.mapping2d import OdometryFusion, ScanOutcome
+from pipelines.records import StoredMap
+from service.store import read_map
 
 
 class LocalizationConfig(BaseModel):

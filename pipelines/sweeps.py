@@ -17,18 +17,18 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.ct_match import CTMatchConfig, TimedCloud, match_sweeps, se2_to_matrix
-from frontends.factors import RelativePoseFactor
+from proto.factors import RelativePoseFactor
 from frontends.plane_localize import PlaneLocalizeResult, PlaneLocalizer, PlaneLocalizerConfig, PlaneMap
 from frontends.planes import Plane, RegionGrowConfig, segment_planes
-from frontends.se2 import between, compose
+from proto.se2 import between, compose
 from frontends.sweep3d import Sweep3DConfig, SweepFrontend, SweepResult
 from frontends.voxel_features import voxel_features
 from graph.fuser import FuserConfig
-from graph.occupancy import place_scans
+from maps.occupancy import place_scans
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
-from .errors import NotReady
-from .pipeline import OdometryFusion, ScanOutcome
+from proto.errors import NotReady
+from pipelines.mapping2d import OdometryFusion, ScanOutcome
 
 
 class NeighbourSweepConfig(BaseModel):

@@ -40,8 +40,8 @@ from pydantic import ValidationError
 
 from proto.models import MAX_RANGE, LaserScan2D, Odometry2D, Pose2D
 
-from .carmen import CarmenLog, OdomRecord, ScanRecord
-from .errors import BadInput, DataError, first_problem
+from formats.carmen import CarmenLog, OdomRecord, ScanRecord
+from proto.errors import BadInput, DataError, first_problem
 
 __all__ = ["BagStream", "is_bag", "read_bag", "read_bag_clouds", "write_ros2_bag", "write_ros1_bag",
            "write_cloud_bag", "SCAN_TYPE", "ODOM_TYPE", "CLOUD_TYPE"]

@@ -1,22 +1,73 @@
-"""A robot's map in the formats other tools read: its pose graph (g2o), its trajectory,
-its occupancy grid (PNG), and 3D clouds (PLY).
+"""What a robot's map is made of, as a pipeline hands it to a store and reads it back:
+keyframes (their scan points), factors and scan rows (``StoredMap``), and what one scan
+added (``ScanBatch``, the unit of work a store commits before the scan is acknowledged).
 
-Everything here works on a ``StoredMap`` (a saved ``.zlmap`` file, or ``durable.snapshot``
-of a live pipeline), so ``zenloc map export`` and the service's ``map?format=png`` answer
-from the same code.
+The helpers below turn a ``StoredMap`` (a saved ``.zlmap`` file, or a live pipeline's
+snapshot) into what other tools read: its pose graph, its trajectory, its occupancy grid,
+so ``zenloc map export`` and the service's ``map?format=png`` answer from the same code.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
 
-from frontends.se2 import compose
 from graph.g2o import PoseGraphData, rot2
-from graph.occupancy import OccupancyConfig, OccupancyGrid, occupancy_grid
+from maps.occupancy import OccupancyConfig, OccupancyGrid, occupancy_grid
+from proto.factors import RelativePoseFactor
+from proto.se2 import compose
 
-from .store import StoredMap
+
+@dataclass
+class KeyframeRow:
+    key: int
+    stamp: float
+    pose: np.ndarray
+    local_pose: np.ndarray
+    odom: np.ndarray
+    points: np.ndarray
+
+
+@dataclass
+class ScanRow:
+    stamp: float
+    anchor: int
+    relative: np.ndarray
+    local_pose: np.ndarray
+    odom: np.ndarray
+
+
+@dataclass
+class ScanBatch:
+    """What one scan added: the unit of work written in one transaction."""
+
+    scan: ScanRow
+    keyframes: list[KeyframeRow] = field(default_factory=list)
+    factors: list[RelativePoseFactor] = field(default_factory=list)
+    first_factor: int = 0                 # position of factors[0] in the graph's factor list
+    removed: list[int] = field(default_factory=list)   # positions of factors taken out
+    meta: dict[str, object] = field(default_factory=dict)
+    queued: Optional[list[RelativePoseFactor]] = None   # the whole queue, when it changed
+
+
+@dataclass
+class StoredMap:
+    robot: str
+    keyframes: list[KeyframeRow]
+    factors: list[RelativePoseFactor]
+    scans: list[ScanRow]
+    meta: dict[str, object]
+    removed: set[int] = field(default_factory=set)   # positions in factors taken out again
+    queued: list[RelativePoseFactor] = field(default_factory=list)
+
+    @property
+    def last_scan_stamp(self) -> Optional[float]:
+        return self.scans[-1].stamp if self.scans else None
+
+    def poses(self) -> np.ndarray:
+        return np.array([k.pose for k in self.keyframes]).reshape(-1, 3)
 
 
 def map_posegraph(m: StoredMap) -> PoseGraphData:
@@ -60,11 +111,3 @@ def map_occupancy(m: StoredMap, config: OccupancyConfig | None = None, sensor=(0
     if not m.keyframes:
         raise ValueError(f"map of {m.robot!r} has no keyframes")
     return occupancy_grid(m.poses(), [k.points for k in m.keyframes], config, sensor, progress)
-
-
-def ply_bytes(points: np.ndarray) -> bytes:
-    """A binary little-endian PLY of (N, 3) points (float32 x y z), written in one array copy."""
-    pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3), dtype="<f4")
-    header = (f"ply\nformat binary_little_endian 1.0\ncomment zenloc map\nelement vertex {len(pts)}\n"
-              "property float x\nproperty float y\nproperty float z\nend_header\n")
-    return header.encode("ascii") + pts.tobytes()

@@ -20,17 +20,17 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.cloud_clean import remove_outliers, voxel_down
-from frontends.factors import RelativePoseFactor
+from proto.factors import RelativePoseFactor
 from frontends.registration3d import ZLockConfig, register_zlock
-from frontends.se2 import between, compose
+from proto.se2 import between, compose
 from frontends.triangulation import ScannerConfig, extract_stripe, to_scanner_frame, triangulate
 from graph.fuser import FuserConfig
-from graph.planning import PlanError, frontier, plan
+from maps.planning import PlanError, frontier, plan
 from graph.pose_graph import GraphConfig, PoseGraph2D
-from graph.traversability import GridConfig, TraversabilityGrid, analyse
+from maps.traversability import GridConfig, TraversabilityGrid, analyse
 
-from .errors import BadInput, NotReady
-from .pipeline import OdometryFusion, ScanOutcome
+from proto.errors import BadInput, NotReady
+from pipelines.mapping2d import OdometryFusion, ScanOutcome
 
 log = logging.getLogger("zenloc.turntable")
 

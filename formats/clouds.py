@@ -16,7 +16,7 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import BadInput, DataError
+from proto.errors import BadInput, DataError
 
 __all__ = ["CLOUD_SUFFIXES", "read_cloud", "write_cloud", "load_cloud", "Registration", "register_clouds"]
 
@@ -67,7 +67,7 @@ def write_cloud(path: str | Path, points: np.ndarray) -> Path:
 def load_cloud(spec: str | Path) -> np.ndarray:
     """A PLY or PCD file, or a bag's first PointCloud2: ``BAG`` (its only PointCloud2 topic)
     or ``BAG:TOPIC``."""
-    from .rosbag import is_bag, read_bag_clouds  # noqa: PLC0415
+    from formats.rosbag import is_bag, read_bag_clouds  # noqa: PLC0415
 
     text = str(spec)
     bag, _, topic = text.partition(":")
@@ -134,3 +134,11 @@ def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = Fal
     return Registration(r.transform, cov, ("rx", "ry", "rz", "x", "y", "z"), "6-DoF (surfels + GICP)",
                         r.gicp_fitness, r.gicp_rmse, r.seconds,
                         "open3d point-to-point, residuals taken as independent: optimistic")
+
+
+def ply_bytes(points: np.ndarray) -> bytes:
+    """A binary little-endian PLY of (N, 3) points (float32 x y z), written in one array copy."""
+    pts = np.ascontiguousarray(np.asarray(points, float).reshape(-1, 3), dtype="<f4")
+    header = (f"ply\nformat binary_little_endian 1.0\ncomment zenloc map\nelement vertex {len(pts)}\n"
+              "property float x\nproperty float y\nproperty float z\nend_header\n")
+    return header.encode("ascii") + pts.tobytes()

@@ -16,18 +16,18 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from frontends.factors import RelativePoseFactor
+from proto.factors import RelativePoseFactor
 from frontends.laser2d import FrontendResult, Laser2DConfig, Laser2DFrontend, odometry_covariance
 from frontends.loop_closure import LoopConfig, LoopVerifier, NeighbourConfig, NeighbourMatcher, relative_submap
 from frontends.scan2d import ScanPoints
-from frontends.se2 import adjoint, between, compose, inverse, tangent_to_world
+from proto.se2 import adjoint, between, compose, inverse, tangent_to_world
 from graph.fuser import FuserConfig, PoseFuser
 from graph.loops import (ConsistencyConfig, LoopBook, LoopConsistency, LoopSearchConfig, loop_candidates,
                          nearest_rows, overlap_gate, search_window, tls_outliers)
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
-from .errors import NotReady, TimeBackwards
-from .odom_buffer import PoseHistory
+from proto.errors import NotReady, TimeBackwards
+from pipelines.history import PoseHistory
 
 
 class PipelineConfig(BaseModel):

@@ -23,13 +23,13 @@ import numpy as np
 import zenoh
 
 from proto import keys, wire
-from proto.errors import ProtoError
+from proto.errors import ProtoError, error_class
 from proto.models import (ErrorReply, LaserScan2D, Odometry2D, Pose2D, RobotStatus, ScanAck, ServiceStatus,
                           Trajectory2D)
 from proto.names import validate_name
 
-from .carmen import CarmenLog, OdomRecord, ScanRecord
-from .errors import BadInput, DataError, NotReady, ServiceUnavailable, UnknownRobot, ZenlocError
+from formats.carmen import CarmenLog, OdomRecord, ScanRecord
+from proto.errors import BadInput, DataError, NotReady, ServiceUnavailable, UnknownRobot, ZenlocError
 
 __all__ = ["ReplayResult", "PoseProber", "replay_carmen", "replay_messages", "query_one", "query_trajectory",
            "wait_for_service", "error_from_reply"]
@@ -39,33 +39,9 @@ log = logging.getLogger("zenloc.replay")
 MAX_ERRORS_KEPT = 10_000
 _SUPPORTS_SCAN_ODOM = "odom" in LaserScan2D.model_fields
 
-def _descendants(cls: type) -> list[type]:
-    out, todo = [], [cls]
-    while todo:
-        c = todo.pop(0)
-        out.append(c)
-        todo.extend(c.__subclasses__())
-    return out
-
-
-def _service_errors() -> dict[str, type[ZenlocError]]:
-    """Each service error code -> its class (the hierarchy in service/errors.py); the codes of
-    proto's own errors (a message that did not decode or validate) are bad input."""
-    out: dict[str, type[ZenlocError]] = {}
-    for cls in _descendants(ZenlocError):
-        out.setdefault(cls.code, cls)
-    for cls in _descendants(ProtoError):
-        out.setdefault(cls.code, BadInput)
-    return out
-
-
-_BY_CODE = _service_errors()
-
-
 def error_from_reply(reply: ErrorReply) -> ZenlocError:
     """The ZenlocError a service ErrorReply stands for (for raising on the client side)."""
-    cls = _BY_CODE.get(reply.code, ServiceUnavailable)
-    return cls(f"service replied [{reply.code}]: {reply.message}")
+    return error_class(reply.code)(f"service replied [{reply.code}]: {reply.message}")
 
 
 def query_one(session: zenoh.Session, selector: str, expected: type, timeout: float = 10.0):

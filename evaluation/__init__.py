@@ -1,0 +1,1 @@
+"""Evaluation: the relation metric, matcher pair evaluation, plots, published figures."""

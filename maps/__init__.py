@@ -1,0 +1,1 @@
+"""Maps derived from the graph: occupancy, traversability, planning."""
