@@ -31,7 +31,7 @@ from proto.se2 import between, compose, inverse  # noqa: E402
 from report import print_table  # noqa: E402
 from formats.carmen import feed, read_carmen  # noqa: E402
 from evaluation.relations import load_relations, relation_error  # noqa: E402
-from pipelines.mapping2d import PipelineConfig, RobotPipeline  # noqa: E402
+from pipelines.mapping2d import PipelineConfig, LaserMapping  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"
 XY, THETA = 0.20, np.radians(1.0)
@@ -39,7 +39,7 @@ XY, THETA = 0.20, np.radians(1.0)
 
 def run(name: str, seconds: float | None, config: dict):
     log = read_carmen(DATA / f"{name}.clf.bz2", max_seconds=seconds)
-    pipe = RobotPipeline(name, PipelineConfig(**config))
+    pipe = LaserMapping(name, PipelineConfig(**config))
     written, stamps = [], []
     t = time.perf_counter()
     for r, _, _ in feed(pipe, log.records):
@@ -112,7 +112,7 @@ def main():
         d = pipe.graph.poses(fresh=True) - pipe.graph.batch_poses()
         d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
         batch_s = time.perf_counter() - t
-        book = pipe._book
+        book = pipe.loops.book
         b, bc, lp, nb = (np.asarray(x) for x in (book.backend_ms, book.backend_cpu_ms, book.loop_ms,
                                                   book.neighbour_ms))
         span = f"{name}" + (f" {args.seconds:.0f} s" if args.seconds else "")

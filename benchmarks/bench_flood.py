@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from proto import keys, wire  # noqa: E402
 from proto.models import Pose3D, PoseEstimate2D, SpinningSweep  # noqa: E402
-from client.replay import wait_for_service  # noqa: E402
+from client.robot import wait_for_service  # noqa: E402
 from service.server import ZenlocService  # noqa: E402
 from service.router import router_settings  # noqa: E402
 from client.session import ZenohSettings, free_port, loopback_pair, open_session  # noqa: E402

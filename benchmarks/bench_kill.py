@@ -34,7 +34,8 @@ from proto.models import RobotStatus, ScanAck  # noqa: E402
 from formats.carmen import read_carmen  # noqa: E402
 from proto.errors import ServiceUnavailable, UnknownRobot  # noqa: E402
 from evaluation.relations import load_relations, relation_error  # noqa: E402
-from client.replay import query_one, replay_carmen  # noqa: E402
+from client.robot import query_one  # noqa: E402
+from service.replay import replay_carmen
 from client.session import ZenohSettings, free_port, open_session  # noqa: E402
 from service.store import read_map, robot_store_path  # noqa: E402
 

@@ -124,7 +124,8 @@ def robot_main(name: str, log_name: str, part: int, parts: int, seconds: float, 
 
     from proto.errors import NotReady, UnknownRobot
     from evaluation.relations import MissingPoseError, load_relations, relation_error
-    from client.replay import query_one, replay_carmen, wait_for_service
+    from client.robot import query_one, wait_for_service
+    from service.replay import replay_carmen
     from client.session import ZenohSettings, open_session
 
     full = read_carmen(DATA / LOGS[log_name])
@@ -217,7 +218,8 @@ def control_main(endpoint: str, mode: str, seconds: float, out: Path, probe_peri
     """The robots' prober, alone in its process, against the bare queryable, for as long as they replay."""
     from proto import keys
     from proto.models import PoseEstimate2D
-    from client.replay import PoseProber, query_one
+    from client.replay import PoseProber
+    from client.robot import query_one
     from client.session import ZenohSettings, open_session
 
     with open_session(ZenohSettings(mode=mode, connect=[endpoint])) as session:
@@ -254,7 +256,7 @@ def _assignments(n: int) -> list[tuple[str, str, int, int]]:
 
 def run(robots: int = 8, seconds: float = 120.0, mode: str = "client", probe_period: float = 0.02,
         quiet: bool = False) -> dict:
-    from client.replay import wait_for_service
+    from client.robot import wait_for_service
     from client.session import ZenohSettings, free_port, open_session
 
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, file=sys.stderr, flush=True))

@@ -4,7 +4,7 @@
 
 1. Mapping: the full pipeline (loops on) over the log; its map is saved as a zenloc map
    file (the same thing `zenloc map save` writes), cached under /tmp.
-2. Localization: a LocalizationPipeline on that file (`zenloc serve --map FILE` runs the
+2. Localization: a LaserLocalization on that file (`zenloc serve --map FILE` runs the
    same) is fed the log ``--passes`` times in a row, each pass with its odometry moved by
    a random rigid transform of up to 1 m and 20 deg (the start pose is known only to
    within that) and its stamps shifted after the previous pass. At each pass start the
@@ -32,10 +32,9 @@ sys.path.insert(0, str(ROOT))
 from frontends.scan2d import ranges_to_points  # noqa: E402
 from proto.se2 import between, compose, tangent_error  # noqa: E402
 from formats.carmen import OdomRecord, feed, read_carmen  # noqa: E402
-from pipelines.durable import snapshot  # noqa: E402
-from pipelines.localization2d import LocalizationConfig, LocalizationPipeline  # noqa: E402
+from pipelines.localization2d import LocalizationConfig, LaserLocalization  # noqa: E402
 from evaluation.relations import load_relations, relation_error  # noqa: E402
-from pipelines.mapping2d import RobotPipeline  # noqa: E402
+from pipelines.mapping2d import LaserMapping  # noqa: E402
 from service.store import SQLiteStore, read_map  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"
@@ -47,14 +46,14 @@ def _points(r, max_range):
 
 def build_map(log, path: Path) -> tuple[Path, np.ndarray, np.ndarray]:
     """Map ``log`` with the full pipeline, save it to ``path``; (path, written stamps, poses)."""
-    pipe = RobotPipeline(Path(path).stem)
+    pipe = LaserMapping(Path(path).stem)
     written = [r.stamp_written for r, _, _ in feed(pipe, log.records)]
     _, poses = pipe.trajectory()
     path = Path(path)
     if path.exists():
         path.unlink()
     with SQLiteStore(path, pipe.name) as store:
-        store.write_map(snapshot(pipe))
+        store.write_map(pipe.snapshot())
     np.savez(path.with_suffix(".traj.npz"), written=np.asarray(written), poses=poses)
     return path, np.asarray(written), poses
 
@@ -66,10 +65,10 @@ def perturbation(rng, max_xy: float = 1.0, max_theta: float = np.radians(20.0)) 
 
 
 def localize_passes(map_path: Path, log, passes: int, seed: int, config: LocalizationConfig | None = None):
-    """Feed the log ``passes`` times to one LocalizationPipeline; per-pass results."""
+    """Feed the log ``passes`` times to one LaserLocalization; per-pass results."""
     rng = np.random.default_rng(seed)
     t_load = time.perf_counter()
-    pipe = LocalizationPipeline("loc", read_map(map_path), config)
+    pipe = LaserLocalization("loc", read_map(map_path), config)
     load_s = time.perf_counter() - t_load
     span = log.records[-1].stamp - log.records[0].stamp + 10.0
     out = []

@@ -38,9 +38,9 @@ def build_map(log_name: str, seconds: float | None = None, rebuild: bool = False
         z = np.load(path)
         return _unpack(z)
     from formats.carmen import feed, read_carmen
-    from pipelines.mapping2d import RobotPipeline
+    from pipelines.mapping2d import LaserMapping
     log = read_carmen(DATA / f"{log_name}.clf.bz2", max_seconds=seconds)
-    pipe = RobotPipeline("reloc")
+    pipe = LaserMapping("reloc")
     scan_pts, is_kf = [], []
     t = time.perf_counter()
     for _, pts, out in feed(pipe, log.records):

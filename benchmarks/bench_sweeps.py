@@ -100,9 +100,9 @@ def ate(drive: Drive, stamps: np.ndarray, poses: np.ndarray) -> tuple[float, flo
 
 
 def pipeline_figures(drive: Drive) -> dict:
-    from pipelines.sweeps import SweepPipeline
+    from pipelines.sweeps import SweepMapping
 
-    pipe = SweepPipeline("sim")
+    pipe = SweepMapping("sim")
     t0 = time.perf_counter()
     ms = []
     for m in messages(drive):

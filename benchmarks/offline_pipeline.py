@@ -14,7 +14,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from formats.carmen import feed, read_carmen  # noqa: E402
 from evaluation.relations import load_relations, relation_error  # noqa: E402
-from pipelines.mapping2d import RobotPipeline  # noqa: E402
+from pipelines.mapping2d import LaserMapping  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 
@@ -29,7 +29,7 @@ log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
 rel = load_relations(DATA / f"{args.log}.relations")
 from pipelines.mapping2d import PipelineConfig  # noqa: E402
 import json as _json  # noqa: E402
-pipe = RobotPipeline("bench", PipelineConfig(**_json.loads(args.config)))
+pipe = LaserMapping("bench", PipelineConfig(**_json.loads(args.config)))
 written = []
 t = time.perf_counter()
 for r, _, _ in feed(pipe, log.records):

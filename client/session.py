@@ -30,7 +30,7 @@ from typing import Iterator, Literal, Optional
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from service.access import AccessControl, acl_rules, rate_limits, read_users
+from client.access import AccessControl, acl_rules, rate_limits, read_users
 from proto.errors import DataError, ServiceUnavailable
 
 __all__ = [

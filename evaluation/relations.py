@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from formats.trajectories import read_tum, write_tum  # noqa: F401  (their old home)
+from proto.errors import DataError
 
 
 class MissingPoseError(KeyError):
@@ -74,3 +75,28 @@ def relation_error(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray,
     rot_deg = np.degrees(rot)
     return RelationError(len(relations), float(trans.mean()), float(trans.std()),
                          float(rot_deg.mean()), float(rot_deg.std()), trans, rot_deg)
+
+
+#: Cartographer's published relation errors (Hess et al. 2016, tables II and V): m and deg, mean ± std
+CARTOGRAPHER_PUBLISHED = {
+    "intel": {"trans_mean": 0.0229, "trans_std": 0.0239, "rot_mean_deg": 0.453, "rot_std_deg": 1.335},
+    "fr079": {"trans_mean": 0.0452, "trans_std": 0.0354, "rot_mean_deg": 0.538, "rot_std_deg": 0.718},
+}
+
+
+def relations_within(relations: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Relations whose two stamps both lie within the span of ``stamps``."""
+    lo, hi = float(np.min(stamps)), float(np.max(stamps))
+    t1, t2 = relations[:, 0], relations[:, 1]
+    return relations[(t1 >= lo) & (t1 <= hi) & (t2 >= lo) & (t2 <= hi)]
+
+
+def evaluate(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray):
+    from evaluation.relations import MissingPoseError, relation_error  # noqa: PLC0415
+
+    if not len(relations):
+        raise DataError("no ground-truth relation falls within the trajectory's time span")
+    try:
+        return relation_error(stamps, poses, relations)
+    except MissingPoseError as exc:
+        raise DataError(f"trajectory does not cover the relations: {exc.args[0] if exc.args else exc}") from None

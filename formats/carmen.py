@@ -233,7 +233,7 @@ def iter_scans(log: CarmenLog) -> Iterator[ScanRecord]:
 
 
 def feed(pipe, records, until: float | None = None) -> Iterator[tuple[ScanRecord, np.ndarray, object]]:
-    """Drive a pipeline (RobotPipeline, LocalizationPipeline) with log records, transport-free:
+    """Drive a pipeline (LaserMapping, LaserLocalization) with log records, transport-free:
     odometry as it comes, each scan as points; yields (record, points, outcome) per scan.
     ``until``: stop at the first record after this stamp."""
     from frontends.scan2d import ranges_to_points  # noqa: PLC0415 (the reader itself needs no frontend)

@@ -110,7 +110,7 @@ def nearest_rows(poses: np.ndarray, current: int, end: int, radius: float, count
 
 @dataclass
 class LoopBook:
-    """What a robot's loop search did (RobotPipeline.loop_report) and what it took."""
+    """What a robot's loop search did (LaserMapping.loop_report) and what it took."""
 
     verified: int = 0
     gated: int = 0               # candidates the covariance gate added beside the radius

@@ -22,7 +22,7 @@ class GraphConfig(BaseModel):
     # Below this a variable keeps its linearization point. 0.01 left the full Intel
     # graph 3.3 mm / 0.026 deg from its batch optimum, 0.0002 leaves 0.012 mm / 0.0002 deg
     # for 8 % more time per scan (benchmarks/offline_pipeline.py intel --batch-check).
-    # With loops batched (RobotPipeline.loop_batch) the update after each batch relinearizes
+    # With loops batched (LaserMapping.loop_batch) the update after each batch relinearizes
     # what the loops moved: the backend's p99 on full Intel is 48-55 ms from 2e-4, 51 ms
     # from 5e-4, 40-44 ms from 1e-3 (benchmarks/bench_backend.py). poses(fresh=True)
     # settles the estimate; from 1e-3 it is then 0.09 mm / 0.0014 deg from the batch
@@ -33,7 +33,7 @@ class GraphConfig(BaseModel):
     loop_kernel_width: float = Field(3.0, gt=0, description="in standard deviations")
     prior_sigma: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
     # extra iSAM2 iterations after a loop closure: one update is a single GN step. Loops
-    # come nearly every keyframe (batched: RobotPipeline's loop_batch), so the next updates
+    # come nearly every keyframe (batched: LaserMapping's loop_batch), so the next updates
     # iterate anyway: on full Intel 0 leaves the graph 0.3 mm / 0.002 deg from its batch
     # optimum (1: 0.014 mm) and takes the backend's p99 from 69 to 52 ms.
     loop_extra_updates: int = Field(0, ge=0)

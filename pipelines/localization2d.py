@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
-from typing import Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -26,15 +25,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from frontends.laser2d import Laser2DConfig, Laser2DFrontend
 from frontends.map_reference import MapMatchConfig, MapReference
 from frontends.relocalize import RelocalizeResult, Relocalizer, RelocalizerConfig
-from frontends.scan2d import make_scan_points
-from proto.se2 import compose, inverse, tangent_error
+from frontends.scan2d import make_scan_points, ranges_to_points
 from graph.fuser import FuserConfig
 from graph.window import SlidingWindow2D, WindowConfig
-
-from proto.errors import NotReady
-from pipelines.mapping2d import OdometryFusion, ScanOutcome
+from pipelines.contract import Capability, Counters, Outcome
+from pipelines.fusion import OdometryFusion
 from pipelines.records import StoredMap
-from service.store import read_map
+from proto.errors import NotReady
+from proto.models import LaserScan2D
+from proto.se2 import compose, inverse, tangent_error
 
 
 class LocalizationConfig(BaseModel):
@@ -54,8 +53,11 @@ class LocalizationConfig(BaseModel):
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005))
 
 
-class LocalizationPipeline(OdometryFusion):
-    """One robot localizing on a frozen map; the same operations as RobotPipeline."""
+class LaserLocalization(OdometryFusion):
+    """One robot localizing with a 2D laser on a frozen map."""
+
+    kind = "laser2d"
+    capabilities = frozenset({Capability.RELOCALIZE})
 
     def __init__(self, name: str, stored: StoredMap, config: LocalizationConfig | None = None):
         self.name = name
@@ -87,11 +89,18 @@ class LocalizationPipeline(OdometryFusion):
         self._rows: list[int] = []
         self._relative: list[np.ndarray] = []
         self._node_pose: dict[int, np.ndarray] = {}
-        self.journal: Callable | None = None
         self.update_ms: list[float] = []   # per scan
 
     # -- scans -------------------------------------------------------------------------------
-    def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> ScanOutcome:
+    def add(self, msg: LaserScan2D) -> Outcome:
+        """One LaserScan2D: its ranges as points in base_link (through its mount), then add_scan."""
+        m = msg.mount
+        points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
+                                  mount=(m.x, m.y, m.theta), max_usable_range=self.config.laser.max_range)
+        odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
+        return replace(self.add_scan(msg.stamp, points, odom), fused=self.fused_pose())
+
+    def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:
         t0 = time.perf_counter()
         odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(points, odom_pose, stamp)
@@ -117,8 +126,8 @@ class LocalizationPipeline(OdometryFusion):
         self.scans_processed += 1
         ms = (time.perf_counter() - t0) * 1e3
         self.update_ms.append(ms)
-        return ScanOutcome(stamp, pose, world_cov, kf.key if kf is not None else None, 0, 0,
-                           result.match is not None, ms)
+        return Outcome(stamp, pose, world_cov, kf.key if kf is not None else None, 0, 0,
+                       result.match is not None, ms)
 
     def _odom_to_map(self, odom_pose) -> np.ndarray:
         return np.asarray(odom_pose, float)
@@ -178,7 +187,12 @@ class LocalizationPipeline(OdometryFusion):
                 self.relocalize_failures += 1
                 self.misses = 0  # try again after another lost_after keyframes
 
-    # -- queries -------------------------------------------------------------------------------
+    # -- status and queries ----------------------------------------------------------------------
+    def counters(self) -> Counters:
+        return Counters(scans_processed=self.scans_processed, keyframes=len(self.window), mode="localization",
+                        last_scan_stamp=self.last_scan_stamp(), localized=bool(self.localized),
+                        relocalizations=int(self.relocalizations))
+
     def relocalize(self, hint=None, hint_covariance=None) -> RelocalizeResult:
         """Search the map for the latest scan now; on success the robot continues from there."""
         if self._last_points is None:
@@ -205,9 +219,3 @@ class LocalizationPipeline(OdometryFusion):
     @property
     def graph(self) -> SlidingWindow2D:
         return self.window
-
-
-def localization_pipeline(config: LocalizationConfig, map_file: str, name: str) -> LocalizationPipeline:
-    """The pipeline factory of ``zenloc serve --map FILE`` (picklable through functools.partial)."""
-    return LocalizationPipeline(name, read_map(map_file), config)
-

@@ -1,33 +1,39 @@
-"""One robot's localization pipeline: the path of a scan from frontend to graph to fuser.
+"""2D laser mapping: the path of one scan from frontend to graph to fuser.
 
-    odometry ──────────────────────────────► fuser.predict ──► published pose
-    scan ─► frontend (local match) ─► graph (keyframes, loops) ─► fuser.correct
+    odometry ──────────────────────────────────────────────────► fuser.predict ──► published pose
+    scan ─► frontend (local match, keyframes) ─► graph: chain factor, Lu-Milios neighbours,
+            loop closer (graph/loop_closer.py) ─► iSAM2 ─► fuser.correct
 
-Transport-free on purpose: the zenoh layer hands it validated messages, the
-offline benchmarks call it directly, and both see the same behaviour.
+Transport-free on purpose: the service hands it validated messages (``add``), the offline
+benchmarks call ``add_scan`` with points directly, and both see the same behaviour. Durable
+through ``snapshot`` / ``restore`` / ``changes`` (what each scan added, for the store).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
-from typing import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from proto.factors import RelativePoseFactor
 from frontends.laser2d import FrontendResult, Laser2DConfig, Laser2DFrontend, odometry_covariance
 from frontends.loop_closure import LoopConfig, LoopVerifier, NeighbourConfig, NeighbourMatcher, relative_submap
-from frontends.scan2d import ScanPoints
-from proto.se2 import adjoint, between, compose, inverse, tangent_to_world
-from graph.fuser import FuserConfig, PoseFuser
-from graph.loops import (ConsistencyConfig, LoopBook, LoopConsistency, LoopSearchConfig, loop_candidates,
-                         nearest_rows, overlap_gate, search_window, tls_outliers)
+from frontends.scan2d import ScanPoints, make_scan_points, ranges_to_points
+from graph.fuser import FuserConfig
+from graph.loop_closer import LoopCloser
+from graph.loops import ConsistencyConfig, LoopSearchConfig
 from graph.pose_graph import GraphConfig, PoseGraph2D
+from maps.occupancy import OccupancyGrid
+from pipelines.contract import Capability, Counters, Outcome
+from pipelines.fusion import OdometryFusion
+from pipelines.records import KeyframeRow, ScanBatch, ScanRow, StoredMap, map_occupancy
+from proto.errors import NotReady
+from proto.factors import RelativePoseFactor
+from proto.models import LaserScan2D
+from proto.se2 import adjoint, between, compose, inverse
 
-from proto.errors import NotReady, TimeBackwards
-from pipelines.history import PoseHistory
+__all__ = ["PipelineConfig", "LaserMapping"]
 
 
 class PipelineConfig(BaseModel):
@@ -54,18 +60,6 @@ class PipelineConfig(BaseModel):
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
 
 
-@dataclass(frozen=True)
-class ScanOutcome:
-    stamp: float
-    pose: np.ndarray          # graph pose of the scan (map frame)
-    covariance: np.ndarray
-    keyframe: int | None      # key if this scan became a keyframe
-    loops_accepted: int
-    loops_rejected: int
-    matched: bool
-    processing_ms: float
-
-
 @dataclass
 class _KeyframeRecord:
     key: int
@@ -73,112 +67,57 @@ class _KeyframeRecord:
     odom: np.ndarray
 
 
-@dataclass(frozen=True)
-class _Offset:
-    relative: np.ndarray
-    covariance: np.ndarray
+@dataclass
+class _Written:
+    """How much of the pipeline a store holds already (``changes`` writes the rest)."""
+
+    keyframes: int = 0
+    factors: int = 0
+    removed: int = 0
+    queued: tuple = ()
 
 
-_AT_KEYFRAME = _Offset(np.zeros(3), np.zeros((3, 3)))
+class LaserMapping(OdometryFusion):
+    """A robot mapping with one 2D laser (and odometry)."""
 
+    kind = "laser2d"
+    capabilities = frozenset({Capability.MAP_FILE, Capability.OCCUPANCY, Capability.DURABLE})
 
-class OdometryFusion:
-    """Odometry moves the published pose: the fuser's prediction, per message.
-
-    Shared by the mapping pipeline and the localization one (service/localization.py);
-    the class using it owns ``fuser``, ``odometry``, ``fused`` (PoseHistory),
-    ``_last_odom_stamp``, ``_last_scan_stamp``, ``odom_processed`` and ``_global_cov`` (the graph's part of the
-    published covariance, map frame).
-    """
-
-    def _init_fusion(self, config: FuserConfig) -> None:
-        """The fusion state every pipeline starts with."""
-        self.fuser = PoseFuser(config)
-        self.odometry = PoseHistory()
-        self.fused = PoseHistory()
-        self._global_cov = np.zeros((3, 3))
-        self._last_scan_stamp = -np.inf
-        self._last_odom_stamp = -np.inf
-        self.odom_processed = 0
-
-    def add_odometry(self, stamp: float, pose) -> tuple[np.ndarray, np.ndarray]:
-        if stamp < self._last_odom_stamp:
-            raise TimeBackwards(f"odometry stamp {stamp:.6f} is before the previous {self._last_odom_stamp:.6f}")
-        self._last_odom_stamp = stamp
-        pose = np.asarray(pose, float)
-        self.odometry.append(stamp, pose)
-        self.fuser.predict(pose, stamp)
-        self.odom_processed += 1
-        if self.fuser.initialized:
-            self.fused.append(stamp, self.fuser.pose, self.published_covariance())
-        return self.fuser.pose, self.published_covariance()
-
-    def published_covariance(self) -> np.ndarray:
-        """What a pose query reports: the graph's marginal of the anchor keyframe (carried to
-        the last scan, map frame) plus the filter's local part (match and odometry since)."""
-        return self.fuser.covariance + self._global_cov
-
-    def odometry_at(self, stamp: float) -> np.ndarray | None:
-        found = self.odometry.at(stamp)
-        return None if found is None else found[0]
-
-    def _place(self, anchor_pose, anchor_cov, result, odom_pose, stamp: float, correct: bool = True):
-        """The scan's map pose from its anchor keyframe's, and its covariance (map frame): the
-        anchor's marginal carried to the scan plus the scan's own match uncertainty. The
-        fuser is corrected with the local part only: successive scans share the anchor's
-        (global) error, so feeding the marginal each scan would count it many times over;
-        the published covariance adds it back (``_global_cov``)."""
-        pose = compose(anchor_pose, result.relative)
-        Ainv = np.linalg.inv(adjoint(result.relative))
-        B = tangent_to_world(pose[2])
-        self._global_cov = B @ Ainv @ anchor_cov @ Ainv.T @ B.T
-        world_cov = self._global_cov + B @ result.covariance @ B.T
-        if correct:
-            local_cov = B @ (result.covariance + np.diag(np.square(self.config.anchor_sigma))) @ B.T
-            self.fuser.correct(pose, local_cov, odom_pose)
-            if self.fuser.initialized and self.fuser.stamp is None:
-                self.fuser.stamp = stamp
-        return pose, world_cov
-
-    def _place_keyframe(self, key: int, odom_pose, stamp: float):
-        """_place for a scan that is a keyframe itself (sweeps, turntable scans): no offset."""
-        return self._place(self.graph.pose(key), self.graph.marginal_covariance(key), _AT_KEYFRAME, odom_pose, stamp)
-
-    def _scan_odometry(self, stamp: float, odom_pose) -> np.ndarray:
-        """A scan's odometry pose (its own, or the stream's at its stamp); refuses time going back."""
-        if stamp < self._last_scan_stamp:
-            raise TimeBackwards(f"scan stamp {stamp:.6f} is before the previous {self._last_scan_stamp:.6f}")
-        if odom_pose is None:
-            odom_pose = self.odometry_at(stamp)
-            if odom_pose is None:
-                if not len(self.odometry):
-                    raise NotReady("no odometry received yet; a scan needs odometry at its stamp")
-                odom_pose = self.odometry.latest[1]  # newer than all odometry: hold the last
-        return np.asarray(odom_pose, float)
-
-
-class RobotPipeline(OdometryFusion):
     def __init__(self, name: str, config: PipelineConfig | None = None):
         self.name = name
         self.config = config or PipelineConfig()
         self.frontend = Laser2DFrontend(self.config.laser)
         self.graph = PoseGraph2D(self.config.graph)
         self.verifier = LoopVerifier(self.config.loop)
-        self.consistency = LoopConsistency(self.config.consistency)
+        self.neighbours = NeighbourMatcher(self.config.neighbours)
+        self.loops = LoopCloser(self.config.loop_search, self.config.consistency, batch=self.config.loop_batch,
+                                extra_updates=self.config.graph.loop_extra_updates)
         self._init_fusion(self.config.fuser)
         self.keyframes: list[_KeyframeRecord] = []
-        self._path_length: list[float] = []
         self._anchor_cov = np.zeros((3, 3))
-        self.loops_accepted = 0
-        self.loops_rejected = 0
-        self.loop_log: list | None = None  # set to a list to record every verification
-        # called with the pipeline after each scan, before add_scan returns (and so before the
-        # scan is acknowledged): the durable store's hook (service/durable.py)
-        self.journal: Callable[["RobotPipeline"], None] | None = None
         self.scans_processed = 0
+        self._written = _Written()
+        self._report_key: tuple | None = None
+        self._report: dict = {}
+
+    @property
+    def loops_accepted(self) -> int:
+        return self.loops.accepted
+
+    @property
+    def loops_rejected(self) -> int:
+        return self.loops.rejected
 
     # -- scans: the local match, the graph, the loops, the correction ------------------------
-    def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> ScanOutcome:
+    def add(self, msg: LaserScan2D) -> Outcome:
+        """One LaserScan2D: its ranges as points in base_link (through its mount), then add_scan."""
+        m = msg.mount
+        points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
+                                  mount=(m.x, m.y, m.theta), max_usable_range=self.config.laser.max_range)
+        odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
+        return replace(self.add_scan(msg.stamp, points, odom), fused=self.fused_pose())
+
+    def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:
         t0 = time.perf_counter()
         odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(points, odom_pose, stamp)
@@ -189,19 +128,11 @@ class RobotPipeline(OdometryFusion):
         self.graph.add_scan(stamp, result.anchor, result.relative)
         pose, world_cov = self._place(self.graph.pose(result.anchor), self._anchor_cov, result, odom_pose, stamp)
         self.scans_processed += 1
-        if self.journal is not None:
-            self.journal(self)
-        return ScanOutcome(stamp, pose, world_cov, result.new_keyframe.key if result.new_keyframe else None,
-                           accepted, rejected, result.match is not None,
-                           (time.perf_counter() - t0) * 1e3)
+        return Outcome(stamp, pose, world_cov, result.new_keyframe.key if result.new_keyframe else None,
+                       accepted, rejected, result.match is not None, (time.perf_counter() - t0) * 1e3)
 
     def _insert_keyframe(self, result: FrontendResult, odom_pose, stamp: float) -> tuple[int, int]:
-        book = self.__dict__.get("_book")
-        if book is None:   # the loop search's record and the Lu-Milios matcher, made on first use
-            book = self._book = LoopBook()
-            self._neighbours = NeighbourMatcher(self.config.neighbours)
-            # a restored graph's keyframes: their marginals now (the loop gate's bound)
-            book.marginals = [self.graph.marginal_covariance(k) for k in self.graph.keys]
+        book = self.loops.book
         kf = result.new_keyframe
         factors: list[RelativePoseFactor] = []
         if result.factor is not None:
@@ -226,40 +157,25 @@ class RobotPipeline(OdometryFusion):
         if self.config.neighbours.enabled and result.factor is not None:
             # Lu-Milios: the new keyframe against the earlier ones its scan overlaps (the
             # anchor is linked by the chain factor already).
-            for j in self._neighbours.candidates(poses, initial, len(self.keyframes)):
+            for j in self.neighbours.candidates(poses, initial, len(self.keyframes)):
                 rec = self.keyframes[j]
-                f = self._neighbours.match(rec.key, rec.scan, kf.key, kf.scan, between(poses[j], initial))
+                f = self.neighbours.match(rec.key, rec.scan, kf.key, kf.scan, between(poses[j], initial))
                 if f is not None:
                     # to an older keyframe, so for iSAM2 like a loop: batched with the loops
-                    book.queued.append(f)
-                    book.neighbour_factors += 1
+                    self.loops.queue(f, neighbour=True)
         t1 = time.perf_counter()
         self.keyframes.append(_KeyframeRecord(kf.key, kf.scan, odom_pose.copy()))
-        self._path_length.append((self._path_length[-1] if self._path_length else 0.0) + step)
+        self.loops.add_keyframe_path(step)
         accepted = rejected = 0
-        if len(self.keyframes) % self.config.loop_every == 0 and result.factor is not None:
-            loops, rejected = self._close_loops(len(self.keyframes) - 1, poses, cov, stamp)
-            book.queued.extend(loops)
+        n = len(self.keyframes)
+        if n % self.config.loop_every == 0 and result.factor is not None:
+            loops, rejected = self.loops.close(n - 1, poses, cov, self.graph, [r.key for r in self.keyframes],
+                                               self._verifier(n - 1, poses), stamp)
             accepted = len(loops)
         t2, c2 = time.perf_counter(), time.thread_time()
-        # One iSAM2 update for the keyframe, its chain link and, every loop_batch keyframes,
-        # the loops and neighbour factors found since: each re-eliminates the Bayes tree from
-        # its old end to the root, and several share most of that path (full Intel: backend
-        # p99 60 ms with neighbours unbatched, see benchmarks/bench_backend.py).
-        if book.queued and len(self.keyframes) % self.config.loop_batch == 0:
-            factors.extend(book.queued)
-            book.queued = []
+        factors.extend(self.loops.take_batch(n))
         self.graph.add_keyframe(kf.key, stamp, initial, factors)
-        self._anchor_cov = self.graph.marginal_covariance(kf.key)
-        book.marginals.append(self._anchor_cov)
-        cc = self.consistency.config
-        if cc.audit_every and len(self.keyframes) % cc.audit_every == 0:
-            err, loops = self.graph.residuals("loop")
-            out = tls_outliers(err, loops, cc.audit_chi2)
-            if out:
-                self.graph.remove_factors(out, iterations=self.config.graph.loop_extra_updates)
-                book.removed += len(out)
-                self._anchor_cov = self.graph.marginal_covariance(kf.key)
+        self._anchor_cov = self.loops.after_update(self.graph, kf.key, n)
         t3, c3 = time.perf_counter(), time.thread_time()
         book.neighbour_ms.append((t1 - t0) * 1e3)
         book.loop_ms.append((t2 - t1) * 1e3)
@@ -267,129 +183,120 @@ class RobotPipeline(OdometryFusion):
         book.backend_cpu_ms.append((c3 - c2) * 1e3)   # the same, in this thread's CPU time
         return accepted, rejected
 
-    def _close_loops(self, row: int, poses: np.ndarray, cov: np.ndarray, stamp: float) -> tuple[list, int]:
-        """Loop factors for keyframe ``row`` (its pose poses[row], marginal cov; not in the
-        graph yet) and the number of candidates rejected."""
-        book = self._book
-        cfg = self.config.loop_search
-        path = np.asarray(self._path_length)
-        current = self.keyframes[row]
-        # (row, search window): None is the verifier's default (ICP, then correlative).
-        plan: list[tuple[int, tuple[float, float] | None]] = [
-            (j, None) for j in loop_candidates(poses, path, row, cfg)]
-        end = row - cfg.min_separation
-        if cfg.gate and end > 0:
-            # Beside the radius: older keyframes the graph's uncertainty allows, and for each
-            # the window the gate spans (a global search where it is wider than the default).
-            radius_rows = [j for j, _ in plan]
-            extra = nearest_rows(poses, row, end, cfg.gate_radius, cfg.gated_candidates, cfg.spacing, radius_rows)
-            exact_left, wide_left = 1, 1     # joint marginals and global searches per keyframe
-            for j in radius_rows + extra:
-                rel = between(poses[j], poses[row])
-                A = adjoint(inverse(rel))
-                # Var(k - j) <= 2 (Var j + Var k): a bound from the marginals, no solve.
-                rel_cov = 2.0 * (A @ book.marginals[j] @ A.T + cov)
-                if j in extra and overlap_gate(rel, rel_cov, cfg.overlap) > cfg.gate_chi2:
-                    continue
-                wx, wt = search_window(rel_cov, cfg.gate_chi2)
-                wide = wx > cfg.local_window_xy or wt > cfg.local_window_theta
-                if wide and exact_left:
-                    # The bound is loose: the graph's own relative covariance (iSAM2's joint
-                    # marginal of j and the anchor, carried along the new link).
-                    exact_left -= 1
-                    prev = self.keyframes[row - 1]
-                    B = adjoint(inverse(between(poses[row - 1], poses[row])))
-                    rel_cov = B @ self.graph.relative_covariance(self.keyframes[j].key, prev.key) @ B.T \
-                        + (cov - B @ book.marginals[row - 1] @ B.T)
-                    if j in extra and overlap_gate(rel, rel_cov, cfg.overlap) > cfg.gate_chi2:
-                        continue
-                    wx, wt = search_window(rel_cov, cfg.gate_chi2)
-                    wide = wx > cfg.local_window_xy or wt > cfg.local_window_theta
-                elif wide:
-                    wide = False     # only the graph's own covariance opens a wide window
-                window = None
-                if wide and wide_left:
-                    wide_left -= 1
-                    window = (min(max(wx, cfg.local_window_xy), cfg.global_window_xy),
-                              min(max(wt, cfg.local_window_theta), cfg.global_window_theta))
-                if j in extra:
-                    plan.append((j, window))
-                    book.gated += 1
-                elif window is not None:
-                    plan = [(i, window if i == j else w) for i, w in plan]
-        if (path[row] - book.last_loop_path > cfg.global_after and row - book.last_global_row >= cfg.global_every
-                and not any(w is not None for _, w in plan)):
-            # Long without a loop: the drift may exceed what the default search reaches.
-            pick = [j for j, _ in plan] or nearest_rows(poses, row, end, cfg.gate_radius, 1, cfg.spacing)
-            if pick:
-                window = (cfg.global_window_xy, cfg.global_window_theta)
-                plan = [(i, w) for i, w in plan if i != pick[0]] + [(pick[0], window)]
-        factors = []
-        rejected = 0
+    def _verifier(self, row: int, poses: np.ndarray):
+        """The loop closer's verify(j, guess, window): keyframe ``row``'s scan against a submap
+        of the keyframes around row j (up to ``loop_submap_half`` each side, none of the
+        recent ones), with the frontend's loop verifier."""
         half = self.config.loop_submap_half
-        expired_before = self.consistency.expired
-        for j, window in plan:
-            lo, hi = max(0, j - half), min(row - cfg.min_separation + 1, j + half + 1)
+        end = row - self.loops.config.min_separation + 1
+        current = self.keyframes[row]
+
+        def verify(j: int, guess, window):
+            lo, hi = max(0, j - half), min(end, j + half + 1)
             neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, max(hi, j + 1))]
-            submap = relative_submap(poses[j], neighbours)
-            guess = between(poses[j], poses[row])
-            verdict = self.verifier.verify(self.keyframes[j].key, submap, current.key, current.scan, guess,
-                                           window=window)
-            book.verified += 1
-            if window is not None:
-                book.last_global_row = row
-                if np.isfinite(verdict.score):   # ICP from the guess failed: the wide search ran
-                    book.global_searches += 1
-                    book.global_accepted += int(verdict.accepted)
-            if verdict.accepted:
-                factors.extend(self.consistency.offer(verdict.factor, poses, row))
-            else:
-                rejected += 1
-            if self.loop_log is not None:
-                self.loop_log.append((stamp, self.keyframes[j].key, current.key, guess, verdict))
-        if factors:
-            book.last_loop_path = float(path[row])
-        rejected += self.consistency.expired - expired_before
-        self.loops_accepted += len(factors)
-        self.loops_rejected += rejected
-        return factors, rejected
+            return self.verifier.verify(self.keyframes[j].key, relative_submap(poses[j], neighbours),
+                                        current.key, current.scan, guess, window=window)
+
+        return verify
 
     def loop_report(self) -> dict:
-        """Loop closures so far: accepted (factors in the graph), rejected (failed verification
-        or expired unconfirmed), pending (awaiting confirmation), and precision: the fraction
-        of loop factors the current solution violates by no more than 20 cm and 1 deg (None
-        without loops). Computing it refreshes the estimate (O(keyframes))."""
-        book = self.__dict__.get("_book") or LoopBook()
-        trans, rot, _ = self.graph.violations("loop")
-        ok = (trans <= 0.20) & (rot <= np.radians(1.0))
-        return {
-            "accepted": self.loops_accepted,
-            "rejected": self.loops_rejected + book.removed,
-            "pending": len(self.consistency.pending),
-            "precision": float(ok.mean()) if len(ok) else None,
-            "violated": int((~ok).sum()),
-            "in_graph": len(trans),
-            "queued": sum(f.kind == "loop" for f in book.queued),   # accepted, waiting for the next batched update
-            "removed": book.removed,             # taken out again by the periodic TLS check
-            "verified": book.verified,
-            "gated": book.gated,
-            "global_searches": book.global_searches,
-            "global_accepted": book.global_accepted,
-            "neighbour_factors": book.neighbour_factors,
-        }
+        """The loop closer's record (graph/loop_closer.py: LoopCloser.report)."""
+        return self.loops.report(self.graph)
 
-    # -- queries ----------------------------------------------------------------------------
-    def latest_pose(self) -> tuple[float, np.ndarray, np.ndarray]:
-        if not self.fuser.initialized or not len(self.fused):
-            raise NotReady(f"robot {self.name!r} has no pose yet (needs odometry and a first scan)")
-        stamp, pose, cov = self.fused.latest
-        return stamp, pose, cov
-
-    def pose_at(self, stamp: float) -> tuple[np.ndarray, np.ndarray]:
-        found = self.fused.at(stamp)
-        if found is None:
-            raise NotReady(f"no pose at {stamp:.6f}: outside the buffered span")
-        return found
+    # -- status and queries ------------------------------------------------------------------
+    def counters(self) -> Counters:
+        """Loop precision is refreshed when the loops change, or every 200 scans: it re-reads the
+        whole estimate."""
+        key = (self.loops_accepted, self.scans_processed // 200)
+        if self._report_key != key:
+            self._report_key = key
+            self._report = self.loop_report()
+        r = self._report
+        return Counters(scans_processed=self.scans_processed, keyframes=len(self.graph),
+                        loops_accepted=self.loops_accepted, loops_rejected=self.loops_rejected,
+                        last_scan_stamp=self.last_scan_stamp(), loops_pending=int(r.get("pending", 0)),
+                        loop_precision=r.get("precision"), loops_violated=int(r.get("violated", 0)))
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         return self.graph.trajectory()
+
+    def occupancy(self) -> OccupancyGrid:
+        """The occupancy grid of its keyframe scans at the graph's poses."""
+        if not len(self.graph):
+            raise NotReady(f"robot {self.name!r} has no keyframes yet")
+        return map_occupancy(self.snapshot())
+
+    # -- durability: snapshot, restore, what a scan added -------------------------------------
+    def snapshot(self) -> StoredMap:
+        """The whole map (final estimates) as a StoredMap: what map save writes."""
+        if not len(self.graph):
+            raise NotReady(f"robot {self.name!r} has no keyframes yet")
+        g, fe = self.graph, self.frontend
+        poses = g.poses()
+        local = {k.key: k.local_pose for k in fe.keyframes}
+        kfs = [KeyframeRow(r.key, g.stamps[r.key], poses[i], local.get(r.key, poses[i]), r.odom, r.scan.points)
+               for i, r in enumerate(self.keyframes)]
+        s = g.scans
+        zero = np.zeros(3)
+        scans = [ScanRow(s.stamps[i], s.anchors[i], s.relative[i], zero, zero) for i in range(len(s))]
+        removed = {id(f) for f in g.removed}
+        return StoredMap(self.name, kfs, [f for f in g.factors if id(f) not in removed], scans,
+                         {"loops_accepted": self.loops_accepted, "loops_rejected": self.loops_rejected,
+                          "frozen": True})
+
+    def changes(self) -> ScanBatch:
+        """What the last scan added since the previous call (its row, new keyframes, new and
+        removed factors, the loop queue when it changed): one store transaction."""
+        w = self._written
+        g, fe = self.graph, self.frontend
+        local = {k.key: k.local_pose for k in fe.keyframes}
+        new_kfs = [KeyframeRow(r.key, g.stamps[r.key], g.pose(r.key), local[r.key], r.odom, r.scan.points)
+                   for r in self.keyframes[w.keyframes:]]
+        s = g.scans
+        i = len(s) - 1
+        row = ScanRow(s.stamps[i], s.anchors[i], s.relative[i], fe._last_local, fe._last_odom)
+        # factors are append-only in the graph (removed ones stay listed), so a position is an id
+        removed = [_position(g.factors, f) for f in g.removed[w.removed:]]
+        queue = list(self.loops.book.queued)
+        queued = tuple(id(f) for f in queue)
+        batch = ScanBatch(row, new_kfs, g.factors[w.factors:], w.factors, removed,
+                          {"loops_accepted": self.loops_accepted, "loops_rejected": self.loops_rejected},
+                          queue if queued != w.queued else None)
+        self._written = _Written(len(self.keyframes), len(g.factors), len(g.removed), queued)
+        return batch
+
+    def restore(self, stored: StoredMap) -> None:
+        """Put this fresh pipeline in the state the stored robot was in after its last scan: the
+        graph by one batch solve from the stored estimates, the frontend from its last
+        keyframes and the last scan's local pose, so the next scan continues the same local map."""
+        if not stored.keyframes:
+            return
+        kfs = stored.keyframes
+        keys = [k.key for k in kfs]
+        self.graph.restore(keys, [k.stamp for k in kfs], stored.poses(), stored.factors, stored.removed)
+        for s in stored.scans:
+            self.graph.add_scan(s.stamp, s.anchor, s.relative)
+        laser = self.config.laser
+        self.keyframes = [_KeyframeRecord(k.key, make_scan_points(k.points, laser.normal_neighbours,
+                                                                  laser.normal_radius), k.odom.copy())
+                          for k in kfs]
+        last = stored.scans[-1]
+        self.frontend.restore([(k.key, k.stamp, k.local_pose, k.points) for k in kfs],
+                              keys[-1] + 1, last.local_pose, last.odom)
+        self._anchor_cov = self.graph.marginal_covariance(keys[-1])
+        self.loops.restore(self.graph, stored.queued)   # the stored queue, the marginals, the path
+        self.loops.accepted = int(stored.meta.get("loops_accepted", 0))
+        self.loops.rejected = int(stored.meta.get("loops_rejected", 0))
+        self._last_scan_stamp = last.stamp
+        self.scans_processed = len(stored.scans)
+        g = self.graph
+        self._written = _Written(len(self.keyframes), len(g.factors), len(g.removed),
+                                 tuple(id(f) for f in self.loops.book.queued))
+
+
+def _position(factors: list, f) -> int:
+    """Index of ``f`` (by identity) in ``factors``; removals are rare, a scan is fine."""
+    for i in range(len(factors) - 1, -1, -1):
+        if factors[i] is f:
+            return i
+    raise ValueError("a removed factor that the graph never held")

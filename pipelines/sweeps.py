@@ -11,7 +11,7 @@ Every sweep is a keyframe: one sweep is 1.4 s of motion, and its factor is the m
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -27,8 +27,11 @@ from graph.fuser import FuserConfig
 from maps.occupancy import place_scans
 from graph.pose_graph import GraphConfig, PoseGraph2D
 
+from frontends.spin_geometry import from_message
+from pipelines.contract import Capability, Counters, Outcome
+from pipelines.fusion import OdometryFusion
 from proto.errors import NotReady
-from pipelines.mapping2d import OdometryFusion, ScanOutcome
+from proto.models import SpinningSweep
 
 
 class NeighbourSweepConfig(BaseModel):
@@ -69,8 +72,11 @@ class SweepKeyframe:
     planes: list[Plane]        # segmented from the deskewed sweep, in its base frame
 
 
-class SweepPipeline(OdometryFusion):
-    """Same queries as service.pipeline.RobotPipeline (pose, trajectory); sweeps instead of scans."""
+class SweepMapping(OdometryFusion):
+    """A robot mapping with a spinning 2D laser: every sweep a keyframe."""
+
+    kind = "sweep"
+    capabilities = frozenset({Capability.CLOUD, Capability.RELOCALIZE})
 
     def __init__(self, name: str, config: SweepPipelineConfig | None = None):
         self.name = name
@@ -84,7 +90,6 @@ class SweepPipeline(OdometryFusion):
         self.loops_rejected = 0
         self.flag_counts: dict[str, int] = {}
         self.last_result: SweepResult | None = None
-        self.journal = None
         self._plane_map: tuple[int, PlaneMap] | None = None     # (keyframes it holds, map)
 
     def _odom_at(self, t: float) -> np.ndarray:
@@ -94,7 +99,13 @@ class SweepPipeline(OdometryFusion):
         # outside the buffered span: hold the nearest end (a sweep may start before odometry)
         return self.odometry.poses[0] if t < self.odometry.stamps[0] else self.odometry.latest[1]
 
-    def add_sweep(self, stamp: float, sweep, odom_pose=None, viewpoint=(0.1, 0.0, 1.0)) -> ScanOutcome:
+    def add(self, msg: SpinningSweep) -> Outcome:
+        """One SpinningSweep: its ranges as timed points in base_link, then add_sweep."""
+        out = self.add_sweep(msg.stamp, from_message(msg, max_range=self.config.sweep.max_range),
+                             viewpoint=tuple((msg.mount.matrix() @ msg.laser.matrix())[:3, 3]))
+        return replace(out, fused=self.fused_pose())
+
+    def add_sweep(self, stamp: float, sweep, odom_pose=None, viewpoint=(0.1, 0.0, 1.0)) -> Outcome:
         """sweep: frontends.spin_geometry.SweepPoints (points at their own times, per-line stamps);
         viewpoint: the laser in base_link (m): the planes' normals face it."""
         t0 = time.perf_counter()
@@ -119,8 +130,8 @@ class SweepPipeline(OdometryFusion):
         pose, world_cov = self._place_keyframe(result.key, odom_pose, stamp)
         self.scans_processed += 1
         self.last_result = result
-        return ScanOutcome(stamp, pose, world_cov, result.key, 0, 0, result.match is not None,
-                           (time.perf_counter() - t0) * 1e3)
+        return Outcome(stamp, pose, world_cov, result.key, 0, 0, result.match is not None,
+                       (time.perf_counter() - t0) * 1e3)
 
     def _planes(self, points: np.ndarray, viewpoint) -> list[Plane]:
         f = voxel_features(points, 0.3)
@@ -173,7 +184,14 @@ class SweepPipeline(OdometryFusion):
                                           robust=True, source="ct_match_rigid"))
         return out
 
-    # -- queries --------------------------------------------------------------------------------
+    # -- status and queries -----------------------------------------------------------------------
+    def counters(self) -> Counters:
+        return Counters(scans_processed=self.scans_processed, keyframes=len(self.graph),
+                        loops_accepted=self.loops_accepted, loops_rejected=self.loops_rejected,
+                        last_scan_stamp=self.last_scan_stamp(),
+                        degenerate_scans=self.flag_counts.get("degenerate", 0),
+                        sparse_scans=self.flag_counts.get("sparse", 0))
+
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         return self.graph.trajectory()
 

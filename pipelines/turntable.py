@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -29,8 +29,10 @@ from maps.planning import PlanError, frontier, plan
 from graph.pose_graph import GraphConfig, PoseGraph2D
 from maps.traversability import GridConfig, TraversabilityGrid, analyse
 
+from pipelines.contract import Capability, Counters, Outcome
+from pipelines.fusion import OdometryFusion
 from proto.errors import BadInput, NotReady
-from pipelines.mapping2d import OdometryFusion, ScanOutcome
+from proto.models import ExploreTarget, Path2D, Pose2D, TraversabilityMap, TurntableFrame
 
 log = logging.getLogger("zenloc.turntable")
 
@@ -64,7 +66,12 @@ class ScanRecord:
     registration: object        # ZLockResult (None for the first scan)
 
 
-class TurntablePipeline(OdometryFusion):
+class TurntableMapping(OdometryFusion):
+    """A robot with a camera + line-laser turntable scanner: each full turn a keyframe."""
+
+    kind = "turntable"
+    capabilities = frozenset({Capability.CLOUD, Capability.TRAVERSABILITY, Capability.EXPLORE, Capability.PLAN})
+
     def __init__(self, name: str, config: TurntablePipelineConfig | None = None):
         self.name = name
         self.config = config or TurntablePipelineConfig()
@@ -77,11 +84,13 @@ class TurntablePipeline(OdometryFusion):
         self.scans_processed = 0            # frames, as the service counts "scans" (acked messages)
         self.loops_accepted = self.loops_rejected = 0
         self.odometry_fallbacks = 0
-        self.journal = None
         self._scan_odom: dict[int, np.ndarray] = {}   # each scan's odometry pose at its first frame
 
     # -- frames -------------------------------------------------------------------------------
-    def add_frame(self, msg) -> ScanOutcome:
+    def add(self, msg: TurntableFrame) -> Outcome:
+        return replace(self.add_frame(msg), fused=self.fused_pose())
+
+    def add_frame(self, msg) -> Outcome:
         """One proto.TurntableFrame; completes its scan on the scan's last step."""
         t0 = time.perf_counter()
         odom = self._scan_odometry(msg.stamp, None)
@@ -112,8 +121,8 @@ class TurntablePipeline(OdometryFusion):
             cov = self.graph.marginal_covariance(last.key)
         else:
             pose, cov = odom, np.diag([1e-4, 1e-4, 1e-5])
-        return ScanOutcome(msg.stamp, pose, cov, finished, 0, 0, finished is not None,
-                           (time.perf_counter() - t0) * 1e3)
+        return Outcome(msg.stamp, pose, cov, finished, 0, 0, finished is not None,
+                       (time.perf_counter() - t0) * 1e3)
 
     def _frame_points(self, msg) -> np.ndarray:
         """A frame's points in the scanner frame S (base_link-aligned, on the floor)."""
@@ -214,6 +223,42 @@ class TurntablePipeline(OdometryFusion):
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         return self.graph.trajectory()
+
+    def counters(self) -> Counters:
+        return Counters(scans_processed=self.scans_processed, keyframes=len(self.graph),
+                        last_scan_stamp=self.last_scan_stamp())
+
+    # -- the queries, as messages --------------------------------------------------------------
+    def traversability_map(self) -> TraversabilityMap:
+        g = self.grid()
+        return TraversabilityMap(robot=self.name, stamp=self._grid_stamp, origin_x=float(g.origin[0]),
+                                 origin_y=float(g.origin[1]), resolution=float(g.resolution), cells=g.as_codes(),
+                                 scans=len(self.scans), points=int(sum(len(s.points) for s in self.scans)))
+
+    def explore_target(self) -> ExploreTarget:
+        f, path = self.explore()
+        stamp = self._grid_stamp
+        if f is None:
+            return ExploreTarget(robot=self.name, stamp=stamp, done=True)
+        return ExploreTarget(
+            robot=self.name, stamp=stamp, done=False, target=Pose2D(x=float(f.target[0]), y=float(f.target[1])),
+            frontier_cells=len(f.cells), frontier_centroid=Pose2D(x=float(f.centroid[0]), y=float(f.centroid[1])),
+            path=None if path is None else self._path_message(path))
+
+    def plan_path(self, x: float, y: float) -> Path2D:
+        try:
+            path = self.plan_to((x, y))
+        except PlanError as exc:
+            return Path2D(robot=self.name, stamp=self._grid_stamp, success=False, reason=str(exc)[:2000],
+                          goal=Pose2D(x=x, y=y))
+        return self._path_message(path)
+
+    def _path_message(self, path) -> Path2D:
+        pts = np.asarray(path.xy, float).reshape(-1, 2)
+        return Path2D(robot=self.name, stamp=self._grid_stamp, success=True, reason="ok",
+                      start=Pose2D(x=float(pts[0, 0]), y=float(pts[0, 1])) if len(pts) else None,
+                      goal=Pose2D(x=float(pts[-1, 0]), y=float(pts[-1, 1])) if len(pts) else None,
+                      points=pts, length=float(path.length))
 
 
 def _scanner_config(s) -> ScannerConfig:

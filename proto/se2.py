@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -67,3 +69,13 @@ def tangent_error(estimate, truth) -> np.ndarray:
     d[2] = wrap(d[2])
     c, s = np.cos(estimate[2]), np.sin(estimate[2])
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])
+
+
+def map_to_odom(base_in_map, base_in_odom) -> np.ndarray:
+    """REP-105's map -> odom from the same instant's map -> base_link and odom -> base_link:
+    T_map_odom = T_map_base * T_odom_base^-1, as (x, y, theta)."""
+    mx, my, mt = (float(v) for v in base_in_map)
+    ox, oy, ot = (float(v) for v in base_in_odom)
+    t = mt - ot
+    c, s = math.cos(t), math.sin(t)
+    return np.array([mx - (c * ox - s * oy), my - (s * ox + c * oy), math.atan2(math.sin(t), math.cos(t))])

@@ -39,31 +39,9 @@ import numpy as np
 from pydantic import BaseModel, ValidationError
 
 from proto.errors import DecodeError, EncodeError, MessageTooLarge, ProtoError, ValidationFailed
-from proto.models import (
-    WIRE_CONTEXT,
-    ErrorReply,
-    ExploreTarget,
-    LineLaserScanner,
-    MapQuery,
-    Path2D,
-    PlanQuery,
-    TraversabilityMap,
-    TurntableFrame,
-    LaserScan2D,
-    Odometry2D,
-    Pose2D,
-    Pose3D,
-    PoseEstimate2D,
-    Transform2D,
-    PoseQuery,
-    RelocalizeQuery,
-    RelocalizeResult2D,
-    RobotStatus,
-    ScanAck,
-    ServiceStatus,
-    SpinningSweep,
-    Trajectory2D,
-)
+from proto.models import WIRE_CONTEXT
+from proto.registry import BY_ID as _BY_ID
+from proto.registry import TYPE_IDS
 
 __all__ = ["MAGIC", "WIRE_VERSION", "MAX_MESSAGE_BYTES", "TYPE_IDS", "encode", "decode", "peek"]
 
@@ -71,31 +49,7 @@ MAGIC = b"ZL"
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # fits a full MAX_TRAJECTORY (64 MB of arrays)
 
-TYPE_IDS: dict[type, int] = {
-    Pose2D: 1,
-    LaserScan2D: 2,
-    Odometry2D: 3,
-    PoseEstimate2D: 4,
-    Trajectory2D: 5,
-    ScanAck: 6,
-    ErrorReply: 7,
-    RobotStatus: 8,
-    ServiceStatus: 9,
-    PoseQuery: 10,
-    RelocalizeQuery: 11,
-    RelocalizeResult2D: 12,
-    Pose3D: 13,
-    SpinningSweep: 14,
-    LineLaserScanner: 15,
-    TurntableFrame: 16,
-    TraversabilityMap: 17,
-    PlanQuery: 18,
-    Path2D: 19,
-    ExploreTarget: 20,
-    MapQuery: 21,
-    Transform2D: 22,
-}
-_BY_ID: dict[int, type] = {v: k for k, v in TYPE_IDS.items()}
+# TYPE_IDS (model -> type id) and its inverse come from proto.registry: never renumber, only append.
 
 _PREFIX = struct.Struct("<2sBBI")
 _ALIGN = 8

@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Optional
 
-from service.access import AccessControl
+from client.access import AccessControl
 from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
 
 __all__ = ["router_settings", "run_router"]

@@ -1,266 +1,234 @@
-"""Where a robot's pipeline runs: a thread of the service, or a child process of its own."""
+"""Where a robot's pipeline runs: a thread of the service, or a child process of its own.
+
+    RobotHost        one robot's pipeline, whatever its sensor: the robot's odometry goes to
+                     a DeadReckoning until its first scan, whose sensor kind (proto.registry)
+                     picks the pipeline (PipelineSettings.make); durable robots are journaled
+                     to, and restored from, their store (service/store.py) here
+    ProcessBackend   the same operations, run by a child Python process over a socket pair
+
+Python's GIL makes the choice of where matter: the matcher releases and re-takes the GIL
+many times per scan, and a zenoh callback waiting for it can be starved for the whole scan
+(~5 ms), so the pose queryable only keeps a ~1 ms p99 when the heavy work runs in another
+process. It also lets robots use separate cores. The robot's queue, counters, snapshot and
+publishing stay in the service process either way (service/robot.py).
+"""
 
 from __future__ import annotations
 
 import logging
 import os
 import sys
-from typing import Callable
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Union
 
 import numpy as np
 
-from frontends.scan2d import ranges_to_points
+from pipelines.contract import Capability, Counters, OdometryOutcome, Outcome, Pipeline
+from pipelines.fusion import DeadReckoning
+from pipelines.localization2d import LaserLocalization, LocalizationConfig
+from pipelines.mapping2d import LaserMapping, PipelineConfig
+from proto.errors import BadInput, InternalError, NotReady, ZenlocError, error_class
+from proto.registry import plural, sensor_kind
 from proto.se2 import tangent_to_world
 
-from proto.errors import (Backpressure, BadInput, NotReady, ServiceUnavailable, TimeBackwards, UnknownRobot,
-    ZenlocError)
-from pipelines.mapping2d import PipelineConfig, RobotPipeline
+__all__ = ["PipelineSettings", "RobotHost", "ProcessBackend", "WorkerFailed", "WORKER_NICE"]
 
 log = logging.getLogger("zenloc.service")
 
 # Scan matching is throughput work, answering queries latency work: the child runs niced.
 WORKER_NICE = 10
 
-
-# A robot's pipeline runs either in a thread of this process ("thread") or in a
-# child process of its own ("process", the default). Python's GIL makes the
-# choice matter: the matcher releases and re-takes the GIL many times per scan,
-# and a zenoh callback waiting for it can be starved for the whole scan (~5 ms),
-# so the pose queryable only keeps a ~1 ms p99 when the heavy work runs in
-# another process. It also lets robots use separate cores. The robot's queue,
-# counters, snapshot and publishing stay in this process either way.
+#: how each pipeline kind is described in replies ("robot 'r1' maps with a spinning laser")
+_DOING = {"laser2d": "maps with a 2D laser", "sweep": "maps with a spinning laser",
+          "turntable": "maps with a turntable scanner"}
 
 
-def default_pipeline(config: PipelineConfig, name: str) -> RobotPipeline:
-    return RobotPipeline(name, config)
+class WorkerFailed(InternalError):
+    """The pipeline raised something that is not a ZenlocError (a bug), or its process died."""
 
 
-class LocalBackend:
-    """The pipeline operations a robot's worker needs, with plain-data results."""
+@dataclass(frozen=True)
+class PipelineSettings:
+    """What a robot's pipeline is made from (picklable: it travels to the worker process)."""
 
-    def __init__(self, pipeline: RobotPipeline):
-        self.pipeline = pipeline
+    mapping: PipelineConfig = field(default_factory=PipelineConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+    map_file: Optional[str] = None      # serve --map: every 2D laser robot localizes on it
+    data_dir: Optional[str] = None      # serve --data-dir: every robot kept in DIR/<robot>.zlmap
 
-    def odometry(self, stamp: float, x: float, y: float, theta: float):
-        pipe = self.pipeline
-        pose, cov = pipe.add_odometry(stamp, (x, y, theta))
-        return np.asarray(pose, float), np.asarray(cov, float), bool(pipe.fuser.initialized)
+    @property
+    def fuser(self):
+        """The filter a robot's odometry drives before its first scan (its pipeline keeps it)."""
+        return self.localization.fuser if self.map_file is not None else self.mapping.fuser
 
-    def scan(self, stamp: float, ranges: np.ndarray, angle_min: float, angle_increment: float,
-             range_min: float, range_max: float, mount, odom):
-        pipe = self.pipeline
-        points = ranges_to_points(ranges, angle_min, angle_increment, range_min, range_max, mount=mount,
-                                  max_usable_range=pipe.config.laser.max_range)
-        out = pipe.add_scan(stamp, points, None if odom is None else np.asarray(odom, float))
-        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
-                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
-                "fused": self._fused(), **self._report()}
+    def make(self, name: str, kind: str) -> Pipeline:
+        """The pipeline for a robot whose scans are of sensor ``kind``."""
+        what = {"laser2d": "2D laser scans", "sweep": "sweeps", "turntable": "turntable frames"}.get(kind, kind)
+        if kind == "laser2d":
+            if self.map_file is not None:
+                from service.store import read_map  # noqa: PLC0415
 
-    def sweep(self, msg):
-        """One spinning-laser sweep (proto.SpinningSweep). A robot's first sweep makes its
-        pipeline a SweepPipeline (a robot has one sensor: the server refuses a second)."""
-        from frontends.spin_geometry import from_message
-
-        from pipelines.sweeps import SweepPipeline
-
-        pipe = self._adopt(SweepPipeline, "sweeps")
-        out = pipe.add_sweep(msg.stamp, from_message(msg, max_range=pipe.config.sweep.max_range),
-                             viewpoint=tuple((msg.mount.matrix() @ msg.laser.matrix())[:3, 3]))
-        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
-                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
-                "degenerate_scans": pipe.flag_counts.get("degenerate", 0),
-                "sparse_scans": pipe.flag_counts.get("sparse", 0), "fused": self._fused()}
-
-    def frame(self, msg):
-        """One turntable frame (proto.TurntableFrame); a robot's first makes its pipeline a
-        TurntablePipeline, as sweep() does."""
-        from pipelines.turntable import TurntablePipeline
-
-        pipe = self._adopt(TurntablePipeline, "turntable frames")
-        out = pipe.add_frame(msg)
-        return {"pose": np.asarray(out.pose, float), "covariance": np.asarray(out.covariance, float),
-                "processing_ms": float(out.processing_ms), "keyframes": len(pipe.graph),
-                "loops_accepted": 0, "loops_rejected": 0, "fused": self._fused()}
-
-    def _fused(self):
-        """(stamp, pose, covariance) the published pose is now, after the scan's correction;
-        None before the filter has a map pose. Without it a robot that stands still while
-        it scans (no odometry after the scan) would be answered the pose from before it."""
-        pipe = self.pipeline
-        if not pipe.fuser.initialized or not np.isfinite(pipe._last_odom_stamp):
-            return None
-        return (float(pipe._last_odom_stamp), np.asarray(pipe.fuser.pose, float),
-                np.asarray(pipe.published_covariance(), float))
-
-    def _adopt(self, cls, what: str):
-        """The robot's pipeline as ``cls``: made from the fresh 2D one on the robot's first such
-        message (its odometry so far carries over); refused once 2D scans were mapped."""
-        pipe = self.pipeline
-        if isinstance(pipe, cls):
-            return pipe
-        if not isinstance(pipe, RobotPipeline) or pipe.scans_processed or len(pipe.graph):
-            raise BadInput(f"robot {pipe.name!r} already maps with another sensor (or localizes on a 2D "
-                           f"map); {what} are refused")
-        if pipe.journal is not None:
+                return LaserLocalization(name, read_map(self.map_file), self.localization)
+            return LaserMapping(name, self.mapping)
+        if self.map_file is not None:
+            raise BadInput(f"robot {name!r}: this service localizes 2D laser robots on a saved map "
+                           f"(serve --map); {what} are refused")
+        if self.data_dir is not None:
             raise BadInput(f"the durable store (--data-dir) keeps 2D laser robots only, for now; {what} are "
                            "refused (serve without --data-dir for this robot)")
-        new = cls(pipe.name)
-        new.odometry, new.fuser, new.fused = pipe.odometry, pipe.fuser, pipe.fused
-        new._last_odom_stamp, new.odom_processed = pipe._last_odom_stamp, pipe.odom_processed
-        self.pipeline = new
-        return new
+        if kind == "sweep":
+            from pipelines.sweeps import SweepMapping  # noqa: PLC0415
 
-    def _turntable(self):
+            return SweepMapping(name)
+        if kind == "turntable":
+            from pipelines.turntable import TurntableMapping  # noqa: PLC0415
+
+            return TurntableMapping(name)
+        raise BadInput(f"no pipeline for sensor kind {kind!r}")
+
+
+#: a robot's pipeline comes from settings (picked by its first scan) or, in tests, from a
+#: callable that makes one kind for every robot at once (a module-level one: picklable)
+Factory = Union[PipelineSettings, Callable[[str], Pipeline]]
+
+
+class RobotHost:
+    """One robot's pipeline and the operations the service calls on it (plain-data results)."""
+
+    def __init__(self, name: str, factory: Factory):
+        self.name = name
+        self.factory = factory
+        self.store = None
+        self.pipeline: Optional[Pipeline] = None
+        self.before: Optional[DeadReckoning] = None
+        if not isinstance(factory, PipelineSettings):
+            self.pipeline = factory(name)
+            return
+        self.before = DeadReckoning(factory.fuser)
+        if factory.data_dir is not None:
+            self._open_store(factory.data_dir)
+
+    def _open_store(self, data_dir: str) -> None:
+        """A durable robot: its store, locked now (a worker of a killed service may still be
+        finishing a scan on it); a stored robot is restored at once."""
+        from service.store import SQLiteStore, robot_store_path  # noqa: PLC0415
+
+        Path(data_dir).mkdir(parents=True, exist_ok=True)
+        path = robot_store_path(data_dir, self.name)
+        self.store = SQLiteStore(path, self.name)
+        stored = self.store.load()
+        if stored.scans:
+            pipe = self.factory.make(self.name, "laser2d")
+            pipe.restore(stored)
+            self.pipeline = pipe
+            log.warning("robot %s: resumed from %s (%d keyframes, %d factors, %d scans)", self.name, path,
+                        len(stored.keyframes), len(stored.factors), len(stored.scans))
+
+    # -- input -------------------------------------------------------------------------------
+    def add_odometry(self, stamp: float, x: float, y: float, theta: float) -> OdometryOutcome:
+        return (self.pipeline or self.before).add_odometry(stamp, (x, y, theta))
+
+    def _pipeline_for(self, msg) -> Pipeline:
+        kind = sensor_kind(type(msg))
         pipe = self.pipeline
-        if not hasattr(pipe, "add_frame"):
-            raise BadInput(f"robot {pipe.name!r} has no turntable scanner: no traversability map, exploration "
-                           "or plans")
+        if pipe is None:
+            pipe = self.factory.make(self.name, kind)
+            pipe.continue_from(self.before)
+            self.pipeline, self.before = pipe, None
+        elif pipe.kind != kind:
+            raise BadInput(f"robot {self.name!r} {_DOING.get(pipe.kind, pipe.kind)}; "
+                           f"{plural(type(msg))} are refused")
         return pipe
 
-    def map_reply(self, fmt) -> bytes:
-        """zenloc/<robot>/map: the 2D map file or its occupancy grid as PNG; the turntable
-        robot's traversability grid (message or PNG); a 3D robot's cloud as PLY."""
-        pipe = self.pipeline
-        turntable = hasattr(pipe, "add_frame")
-        if fmt is None:
-            fmt = "grid" if turntable else "file"
-        if fmt == "ply":
-            return self.cloud_ply()
-        if fmt == "file":
-            if turntable:
-                raise BadInput(f"robot {pipe.name!r} maps with a turntable scanner: ask for "
-                               "format=grid, png or ply")
-            return self.map_bytes()
-        if fmt == "png" and not turntable:
-            return self.occupancy_png()
-        return self.grid(fmt)
+    def add(self, msg) -> tuple[Outcome, Counters]:
+        """One scan (LaserScan2D, SpinningSweep, TurntableFrame); stored before it returns."""
+        pipe = self._pipeline_for(msg)
+        out = pipe.add(msg)
+        if self.store is not None:
+            self.store.append(pipe.changes())     # COMMIT before the service acks the scan
+        return out, pipe.counters()
 
-    def occupancy_png(self) -> bytes:
-        """A 2D laser robot's occupancy grid (its keyframe scans at the graph's poses) as PNG."""
-        from pipelines.durable import snapshot
-        from pipelines.records import map_occupancy
-
-        pipe = self.pipeline
-        if not isinstance(pipe, RobotPipeline):
-            kind = "a spinning laser: ask for format=ply" if hasattr(pipe, "add_sweep") else \
-                "a saved map it localizes on: it makes no map of its own"
-            raise BadInput(f"robot {pipe.name!r} has {kind}")
-        if not len(pipe.graph):
-            raise NotReady(f"robot {pipe.name!r} has no keyframes yet")
-        return map_occupancy(snapshot(pipe)).to_png()
-
-    def cloud_ply(self) -> bytes:
-        """A 3D robot's world cloud (sweeps, or turntable scans) as a binary PLY."""
-        from formats.clouds import ply_bytes
-
-        pipe = self.pipeline
-        if not hasattr(pipe, "world_points"):
-            raise BadInput(f"robot {pipe.name!r} has a 2D laser: no 3D cloud (ask for format=file or png)")
-        pts = pipe.world_points()
-        if not len(pts):
-            raise NotReady(f"robot {pipe.name!r} has no complete scan yet: no cloud")
-        return ply_bytes(pts)
-
-    def grid(self, fmt: str) -> bytes:
-        """The traversability map: a TraversabilityMap message, or PNG bytes."""
-        from proto import wire
-        from proto.models import TraversabilityMap
-
-        pipe = self._turntable()
-        g = pipe.grid()
-        if fmt == "png":
-            return g.to_png(None)
-        return wire.encode(TraversabilityMap(robot=pipe.name, stamp=pipe._grid_stamp, origin_x=float(g.origin[0]),
-                                             origin_y=float(g.origin[1]), resolution=float(g.resolution),
-                                             cells=g.as_codes(), scans=len(pipe.scans),
-                                             points=int(sum(len(s.points) for s in pipe.scans))))
-
-    def explore(self) -> bytes:
-        from proto import wire
-        from proto.models import ExploreTarget, Pose2D
-
-        pipe = self._turntable()
-        f, path = pipe.explore()
-        stamp = pipe._grid_stamp
-        if f is None:
-            return wire.encode(ExploreTarget(robot=pipe.name, stamp=stamp, done=True))
-        return wire.encode(ExploreTarget(
-            robot=pipe.name, stamp=stamp, done=False, target=Pose2D(x=float(f.target[0]), y=float(f.target[1])),
-            frontier_cells=len(f.cells), frontier_centroid=Pose2D(x=float(f.centroid[0]), y=float(f.centroid[1])),
-            path=None if path is None else _path_message(pipe, path)))
-
-    def plan(self, x: float, y: float) -> bytes:
-        from maps.planning import PlanError
-        from proto import wire
-        from proto.models import Path2D, Pose2D
-
-        pipe = self._turntable()
-        try:
-            path = pipe.plan_to((x, y))
-        except PlanError as exc:
-            return wire.encode(Path2D(robot=pipe.name, stamp=pipe._grid_stamp, success=False, reason=str(exc)[:2000],
-                                      goal=Pose2D(x=x, y=y)))
-        return wire.encode(_path_message(pipe, path))
-
-    def _report(self) -> dict:
-        """Status extras: loop precision (refreshed when the loops change, or every 200 scans:
-        it re-reads the whole estimate) or, when localizing, the fix."""
-        pipe = self.pipeline
-        if hasattr(pipe, "localized"):
-            return {"mode": "localization", "localized": bool(pipe.localized),
-                    "relocalizations": int(pipe.relocalizations)}
-        report = getattr(pipe, "loop_report", None)
-        if report is None:
-            return {}
-        key = (pipe.loops_accepted, pipe.scans_processed // 200)
-        if getattr(self, "_report_key", None) != key:
-            self._report_key = key
-            r = report()
-            self._last_report = {"loops_pending": int(r.get("pending", 0)), "loop_precision": r.get("precision"),
-                                 "loops_violated": int(r.get("violated", 0))}
-        return self._last_report
+    # -- status and queries --------------------------------------------------------------------
+    def counters(self) -> Counters:
+        return Counters() if self.pipeline is None else self.pipeline.counters()
 
     def trajectory(self):
+        if self.pipeline is None:
+            return np.zeros(0), np.zeros((0, 3))
         stamps, poses = self.pipeline.trajectory()
         return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
 
-    def summary(self) -> dict:
-        """Counters of a pipeline that may have been restored from its store."""
+    def _needs(self, capability: Capability, what: str, hint: str = "") -> Pipeline:
         pipe = self.pipeline
-        last = pipe._last_scan_stamp
-        return {"scans_processed": pipe.scans_processed, "keyframes": len(pipe.graph),
-                "loops_accepted": pipe.loops_accepted, "loops_rejected": pipe.loops_rejected,
-                "last_scan_stamp": float(last) if np.isfinite(last) else None}
+        if pipe is None:
+            raise NotReady(f"robot {self.name!r} has sent no scan yet: no {what}")
+        if capability not in pipe.capabilities:
+            doing = "localizes on a saved map" if pipe.counters().mode == "localization" else \
+                _DOING.get(pipe.kind, pipe.kind)
+            raise BadInput(f"robot {self.name!r} {doing}: no {what}{hint}")
+        return pipe
 
-    def map_bytes(self) -> bytes:
-        """The robot's map as a zenloc map file (what ``zenloc map save`` writes)."""
-        import tempfile
-        from pathlib import Path
+    def _formats(self) -> str:
+        caps = self.pipeline.capabilities
+        names = [f for f, c in (("file", Capability.MAP_FILE), ("grid", Capability.TRAVERSABILITY),
+                                ("png", Capability.OCCUPANCY), ("png", Capability.TRAVERSABILITY),
+                                ("ply", Capability.CLOUD)) if c in caps]
+        names = list(dict.fromkeys(names))
+        return f" (ask for format={' or '.join(names)})" if names else " (it makes no map of its own)"
 
-        from pipelines.durable import snapshot
-        from service.store import SQLiteStore
+    def map_reply(self, fmt: Optional[str]) -> bytes:
+        """zenloc/<robot>/map: a 2D robot's map file or occupancy PNG, a turntable robot's
+        traversability grid (message or PNG), a 3D robot's cloud (PLY)."""
+        from proto import wire  # noqa: PLC0415
 
-        pipe = self.pipeline
-        if not isinstance(pipe, RobotPipeline):
-            if hasattr(pipe, "add_sweep"):
-                raise BadInput(f"robot {pipe.name!r} maps with a spinning laser: map files hold 2D laser maps "
-                               "only, for now")
-            raise BadInput(f"robot {pipe.name!r} localizes on a saved map: it makes no map of its own")
-        if not len(pipe.graph):
-            raise NotReady(f"robot {pipe.name!r} has no keyframes yet")
+        caps = self.pipeline.capabilities if self.pipeline is not None else frozenset()
+        if fmt is None:
+            fmt = "grid" if Capability.TRAVERSABILITY in caps else "file"
+        hint = self._formats() if self.pipeline is not None else ""
+        if fmt == "ply":
+            from formats.clouds import ply_bytes  # noqa: PLC0415
+
+            pts = self._needs(Capability.CLOUD, "3D cloud", hint).world_points()
+            if not len(pts):
+                raise NotReady(f"robot {self.name!r} has no complete scan yet: no cloud")
+            return ply_bytes(pts)
+        if fmt == "file":
+            return self._map_file(self._needs(Capability.MAP_FILE, "map file of its own", hint).snapshot())
+        if fmt == "png" and Capability.TRAVERSABILITY not in caps:
+            return self._needs(Capability.OCCUPANCY, "occupancy grid", hint).occupancy().to_png()
+        pipe = self._needs(Capability.TRAVERSABILITY, "traversability map", hint)
+        return pipe.grid().to_png(None) if fmt == "png" else wire.encode(pipe.traversability_map())
+
+    def _map_file(self, snapshot) -> bytes:
+        """A map as a zenloc map file (what ``zenloc map save`` writes)."""
+        from service.store import SQLiteStore  # noqa: PLC0415
+
         with tempfile.TemporaryDirectory(prefix="zenloc-map-") as d:
             path = Path(d) / "map.zlmap"
-            with SQLiteStore(path, pipe.name) as store:
-                store.write_map(snapshot(pipe))
+            with SQLiteStore(path, self.name) as store:
+                store.write_map(snapshot)
             return path.read_bytes()
+
+    def explore(self) -> bytes:
+        from proto import wire  # noqa: PLC0415
+
+        what = "traversability map, exploration or plans"
+        return wire.encode(self._needs(Capability.EXPLORE, what, " (it has no turntable scanner)").explore_target())
+
+    def plan(self, x: float, y: float) -> bytes:
+        from proto import wire  # noqa: PLC0415
+
+        what = "traversability map, exploration or plans"
+        return wire.encode(self._needs(Capability.PLAN, what, " (it has no turntable scanner)").plan_path(x, y))
 
     def relocalize(self, hint, sigma_xy: float, sigma_theta: float) -> dict:
         pipe = self.pipeline
-        if not hasattr(pipe, "relocalize"):
-            raise BadInput(f"robot {pipe.name!r} is mapping, not localizing on a saved map "
+        if pipe is not None and Capability.RELOCALIZE not in pipe.capabilities and pipe.kind == "laser2d":
+            raise BadInput(f"robot {self.name!r} is mapping, not localizing on a saved map "
                            "(serve --map FILE): there is no saved map to search")
+        pipe = self._needs(Capability.RELOCALIZE, "map to relocalize on")
         cov = None if hint is None else np.diag([sigma_xy ** 2, sigma_xy ** 2, sigma_theta ** 2])
         r = pipe.relocalize(None if hint is None else np.asarray(hint, float), cov)
         pose, cov = np.asarray(r.pose, float), np.asarray(r.covariance, float)
@@ -273,38 +241,23 @@ class LocalBackend:
                 "stamp": float(pipe._last_scan_stamp)}
 
     def close(self, timeout: float = 0.0) -> None:
-        store = getattr(self.pipeline, "store", None)
-        if store is not None:
-            store.close()
+        if self.store is not None:
+            self.store.close()
+            self.store = None
 
 
-def _path_message(pipe, path):
-    from proto.models import Path2D, Pose2D
-
-    pts = np.asarray(path.xy, float).reshape(-1, 2)
-    return Path2D(robot=pipe.name, stamp=pipe._grid_stamp, success=True, reason="ok",
-                  start=Pose2D(x=float(pts[0, 0]), y=float(pts[0, 1])) if len(pts) else None,
-                  goal=Pose2D(x=float(pts[-1, 0]), y=float(pts[-1, 1])) if len(pts) else None,
-                  points=pts, length=float(path.length))
+#: the operations a backend offers (RobotHost's methods, called by name in the child)
+OPS = ("add_odometry", "add", "counters", "trajectory", "map_reply", "explore", "plan", "relocalize")
 
 
-class WorkerFailed(ZenlocError):
-    """The pipeline raised something that is not a ZenlocError (a bug), or its process died."""
-
-    code = "internal"
-
-
-_ERROR_TYPES = {cls.__name__: cls for cls in (BadInput, TimeBackwards, UnknownRobot, Backpressure, NotReady,
-                                              ServiceUnavailable, ZenlocError)}
-
-
-def worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> None:
-    """Serve (op, args) requests on ``conn`` with a LocalBackend until "close" or EOF."""
+def worker_main(conn, name: str, factory: Factory) -> None:
+    """Serve (op, args) requests on ``conn`` with a RobotHost until "close" or EOF."""
     try:
-        backend = LocalBackend(factory(name))
+        host = RobotHost(name, factory)
     except Exception as exc:
         logging.getLogger("zenloc.worker").exception("robot %s: cannot create its pipeline", name)
-        conn.send(("err", ("WorkerFailed", "internal", f"cannot create pipeline: {type(exc).__name__}: {exc}")))
+        conn.send(("err", (getattr(exc, "code", "internal") if isinstance(exc, ZenlocError) else "internal",
+                           f"cannot create pipeline: {type(exc).__name__}: {exc}")))
         return
     conn.send(("ok", None))
     while True:
@@ -313,15 +266,17 @@ def worker_main(conn, name: str, factory: Callable[[str], RobotPipeline]) -> Non
         except (EOFError, OSError):
             return
         if op == "close":
-            backend.close()
+            host.close()
             return
         try:
-            reply = ("ok", getattr(backend, op)(*args))
+            if op not in OPS:
+                raise InternalError(f"unknown operation {op!r}")
+            reply = ("ok", getattr(host, op)(*args))
         except ZenlocError as exc:
-            reply = ("err", (type(exc).__name__, exc.code, str(exc)))
+            reply = ("err", (exc.code, str(exc)))
         except Exception as exc:
             logging.getLogger("zenloc.worker").exception("robot %s: %s failed", name, op)
-            reply = ("err", ("WorkerFailed", "internal", f"{type(exc).__name__}: {exc}"))
+            reply = ("err", ("internal", f"{type(exc).__name__}: {exc}"))
         try:
             conn.send(reply)
         except (EOFError, OSError):
@@ -369,7 +324,7 @@ def worker_entry() -> None:
 
 
 class ProcessBackend:
-    """LocalBackend's operations, run by a child Python process over a socket pair.
+    """RobotHost's operations, run by a child Python process over a socket pair.
 
     A plain subprocess (not multiprocessing's spawn/forkserver): nothing of the
     parent's __main__ is re-run, and nothing is forked from a process that runs
@@ -399,7 +354,7 @@ class ProcessBackend:
         self.ready = False
         self.dead = False
 
-    def assign(self, name: str, factory: Callable[[str], RobotPipeline]) -> "ProcessBackend":
+    def assign(self, name: str, factory: Factory) -> "ProcessBackend":
         self.name = name
         self.assigned = True
         try:
@@ -427,8 +382,9 @@ class ProcessBackend:
     def _result(status: str, value):
         if status == "ok":
             return value
-        cls_name, code, message = value
-        exc = _ERROR_TYPES.get(cls_name, WorkerFailed)(message)
+        code, message = value
+        cls = WorkerFailed if code == "internal" else error_class(code)
+        exc = cls(message)
         exc.code = code
         raise exc
 
@@ -449,39 +405,6 @@ class ProcessBackend:
             raise WorkerFailed(f"robot {self.name!r}: its pipeline process is gone") from None
         return self._result(*self._recv())
 
-    def odometry(self, *args):
-        return self._call("odometry", *args)
-
-    def scan(self, *args):
-        return self._call("scan", *args)
-
-    def sweep(self, *args):
-        return self._call("sweep", *args)
-
-    def frame(self, *args):
-        return self._call("frame", *args)
-
-    def map_reply(self, *args):
-        return self._call("map_reply", *args)
-
-    def explore(self):
-        return self._call("explore")
-
-    def plan(self, *args):
-        return self._call("plan", *args)
-
-    def trajectory(self):
-        return self._call("trajectory")
-
-    def summary(self):
-        return self._call("summary")
-
-    def map_bytes(self):
-        return self._call("map_bytes")
-
-    def relocalize(self, *args):
-        return self._call("relocalize", *args)
-
     def close(self, timeout: float = 5.0) -> None:
         import subprocess
 
@@ -500,3 +423,17 @@ class ProcessBackend:
             self.proc.wait(2.0)
         if not self.conn.closed:
             self.conn.close()
+
+
+def _op(name: str):
+    def call(self, *args):
+        return self._call(name, *args)
+
+    call.__name__ = name
+    call.__doc__ = f"RobotHost.{name}, in the child process."
+    return call
+
+
+for _name in OPS:
+    setattr(ProcessBackend, _name, _op(_name))
+

@@ -24,7 +24,7 @@ import zenoh
 from proto.se2 import compose, wrap
 from proto import keys, wire
 from proto.models import ExploreTarget, Odometry2D, PoseEstimate2D, ScanAck, Trajectory2D, TraversabilityMap
-from client.replay import query_one, wait_for_service
+from client.robot import query_one, wait_for_service
 from tests.render_tri import Camera, Scene, render_stripes, turntable_frame
 
 

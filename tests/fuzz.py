@@ -33,7 +33,9 @@ from proto.models import (MAX_BEAMS, MAX_IMAGE_SIDE, MAX_STRIPE_ROWS, MAX_SWEEP_
                           LaserScan2D, LineLaserScanner, Odometry2D, Pose2D, Pose3D, PoseEstimate2D, RobotStatus,
                           ScanAck, ServiceStatus, SpinningSweep, Trajectory2D, TurntableFrame)
 from formats.carmen import CarmenLog
-from client.replay import ReplayResult, query_one, query_trajectory, replay_carmen, wait_for_service
+from client.replay import ReplayResult
+from client.robot import query_one, query_trajectory, wait_for_service
+from service.replay import replay_carmen
 from service.server import DEFAULT_MAX_INPUT_BYTES, ZenlocService
 from client.session import loopback_pair, open_session
 from tests.test_proto_samples import frame_kwargs, sweep_kwargs

@@ -15,15 +15,14 @@ def intel_segment(data_dir: Path, seconds: float = SECONDS):
     import tempfile
 
     from formats.carmen import feed, read_carmen
-    from pipelines.durable import snapshot
-    from pipelines.mapping2d import RobotPipeline
+    from pipelines.mapping2d import LaserMapping
     from service.store import SQLiteStore
 
     log = read_carmen(data_dir / "carmen" / "intel.clf.bz2", max_seconds=seconds)
-    pipe = RobotPipeline("intel")
+    pipe = LaserMapping("intel")
     for _ in feed(pipe, log.records):
         pass
-    m = snapshot(pipe)
+    m = pipe.snapshot()
     with tempfile.TemporaryDirectory(prefix="zenloc-test-") as d:
         path = Path(d) / "intel.zlmap"
         with SQLiteStore(path, "intel") as store:

@@ -9,7 +9,7 @@ import pytest
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
-from service.access import AccessControl, acl_rules, read_users
+from client.access import AccessControl, acl_rules, read_users
 from service.cli import app
 from proto.errors import BadInput, DataError
 from client.session import TlsSettings, ZenohSettings, make_config

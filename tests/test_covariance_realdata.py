@@ -13,7 +13,7 @@ from frontends.scan2d import ranges_to_points
 from proto.se2 import between, compose, tangent_error, tangent_to_world
 from formats.carmen import OdomRecord
 from evaluation.relations import load_relations
-from pipelines.mapping2d import RobotPipeline
+from pipelines.mapping2d import LaserMapping
 
 pytestmark = pytest.mark.realdata
 
@@ -29,7 +29,7 @@ def _jac(f, x, h=1e-6):
 
 
 def test_graph_and_published_covariances_against_relations(intel_head, data_dir):
-    pipe = RobotPipeline("intel")
+    pipe = LaserMapping("intel")
     rows = []  # per scan: written stamp, anchor, relative, local world cov, published cov
     for r in intel_head.records:
         if isinstance(r, OdomRecord):

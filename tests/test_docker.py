@@ -14,7 +14,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from service.access import AccessControl, read_users
+from client.access import AccessControl, read_users
 from service.cli import app
 
 DOCKER = Path(__file__).resolve().parents[1] / "docker"

@@ -6,7 +6,7 @@ import pytest
 
 from proto.models import KNOWN_ERROR_CODES, ErrorReply
 from proto.errors import BadInput, Backpressure, NotReady, StampJump, ZenlocError
-from client.replay import error_from_reply
+from client.robot import error_from_reply
 
 
 @pytest.mark.parametrize("code", KNOWN_ERROR_CODES)

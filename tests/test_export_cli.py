@@ -137,23 +137,22 @@ def test_ply_of_sweeps_and_turntable_scans(tmp_path):
     from proto.models import parse_map_query
     from formats.clouds import read_cloud
     from proto.errors import BadInput, NotReady
-    from pipelines.mapping2d import RobotPipeline
-    from service.workers import LocalBackend
+    from service.workers import PipelineSettings, RobotHost
     from tests.render_tri import Camera, render_stripes, room_scene, turntable_frame
     from tests.sim3d import flat, simulate_sweep
 
     assert parse_map_query("format=ply").format == "ply"
     # a spinning laser: two sweeps, the second 0.3 m on
-    sweeps = LocalBackend(RobotPipeline("spin"))
-    with pytest.raises(BadInput, match="2D laser"):          # no sweep yet: still a 2D robot
+    sweeps = RobotHost("spin", PipelineSettings())
+    with pytest.raises(NotReady, match="no scan yet"):       # no sweep yet: no pipeline, no map
         sweeps.map_reply("ply")
     scene = flat(0)
     for i, x in enumerate((1.2, 1.5)):
         t0 = 1000.0 + 5 * i
-        sweeps.odometry(t0 - 0.5, x, 1.2, 0.0)
+        sweeps.add_odometry(t0 - 0.5, x, 1.2, 0.0)
         msg = simulate_sweep(scene, (x, 1.2, 0.0), seed=i, t0=t0, seq=i)
-        sweeps.odometry(msg.stamp + 0.01, x, 1.2, 0.0)
-        sweeps.sweep(msg)
+        sweeps.add_odometry(msg.stamp + 0.01, x, 1.2, 0.0)
+        sweeps.add(msg)
     (tmp_path / "spin.ply").write_bytes(sweeps.map_reply("ply"))
     pts = read_cloud(tmp_path / "spin.ply")
     world = sweeps.pipeline.world_points()
@@ -163,18 +162,18 @@ def test_ply_of_sweeps_and_turntable_scans(tmp_path):
     with pytest.raises(BadInput, match="ply"):
         sweeps.map_reply("png")
     # a turntable scanner: one 360-deg scan of 45 frames
-    tt = LocalBackend(RobotPipeline("p88"))
+    tt = RobotHost("p88", PipelineSettings())
     cam, room = Camera(), room_scene()
     t = 100.0
     for k in range(45):
         theta = 2 * math.pi * k / 45
         stripes, _ = render_stripes(room, (-0.5, -0.5, 0.0), theta, cam, jitter=0.1, seed=k)
-        tt.odometry(t, -0.5, -0.5, 0.0)
+        tt.add_odometry(t, -0.5, -0.5, 0.0)
         t += 0.02
         if k == 0:
-            with pytest.raises(BadInput):
+            with pytest.raises(NotReady):
                 tt.map_reply("ply")
-        tt.frame(turntable_frame(stripes, theta, cam, stamp=t, seq=k, scan_id=0, step=k, steps=45))
+        tt.add(turntable_frame(stripes, theta, cam, stamp=t, seq=k, scan_id=0, step=k, steps=45))
         if k == 0:
             with pytest.raises(NotReady):                     # a turntable robot without a whole scan
                 tt.map_reply("ply")

@@ -9,7 +9,7 @@ import pytest
 
 from service.cli import relations_within
 from evaluation.relations import load_relations, relation_error
-from client.replay import replay_carmen
+from service.replay import replay_carmen
 from service.server import ZenlocService
 from client.session import loopback_pair, open_session
 

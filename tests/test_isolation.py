@@ -19,7 +19,7 @@ import pytest
 
 from proto import keys, wire
 from proto.models import ErrorReply, PoseEstimate2D, Pose3D, ScanAck, SpinningSweep
-from pipelines.mapping2d import RobotPipeline
+from pipelines.mapping2d import LaserMapping
 from client.replay import PoseProber
 from client.session import ZenohSettings, open_session
 from tests.test_service_support import (  # noqa: F401 (fixture)
@@ -38,9 +38,9 @@ from tests.test_service_support import (  # noqa: F401 (fixture)
 pytestmark = pytest.mark.timeout(90)
 
 
-def crash_for_some(name: str) -> RobotPipeline:
+def crash_for_some(name: str) -> LaserMapping:
     """Robots named crash* get a pipeline that raises on every scan (module level: picklable)."""
-    return CrashingPipeline(name) if name.startswith("crash") else RobotPipeline(name)
+    return CrashingPipeline(name) if name.startswith("crash") else LaserMapping(name)
 
 
 def _second_session(h):

@@ -49,10 +49,10 @@ def test_a_start_prior_that_is_wrong_is_not_believed(mapped):
     log, path, written, poses, rel = mapped
     from proto.se2 import compose
     from formats.carmen import OdomRecord
-    from pipelines.localization2d import LocalizationPipeline
+    from pipelines.localization2d import LaserLocalization
     from service.store import read_map
 
-    pipe = LocalizationPipeline("x", read_map(path))
+    pipe = LaserLocalization("x", read_map(path))
     T = np.array([6.0, -4.0, 0.3])
     n = 0
     for r in log.records:
@@ -73,10 +73,10 @@ def test_a_kidnapped_robot_is_found_again(mapped):
     log, path, written, poses, rel = mapped
     from proto.se2 import between, compose
     from formats.carmen import OdomRecord
-    from pipelines.localization2d import LocalizationPipeline
+    from pipelines.localization2d import LaserLocalization
     from service.store import read_map
 
-    pipe = LocalizationPipeline("k", read_map(path))
+    pipe = LaserLocalization("k", read_map(path))
     t0 = log.records[0].stamp
     first = [r for r in log.records if r.stamp - t0 < 80]
     later = [r for r in log.records if r.stamp - t0 >= 130]

@@ -9,7 +9,7 @@ from frontends.scan2d import make_scan_points, ranges_to_points
 from proto.se2 import between
 from formats.carmen import feed
 from evaluation.relations import load_relations, relation_error
-from pipelines.mapping2d import PipelineConfig, RobotPipeline
+from pipelines.mapping2d import PipelineConfig, LaserMapping
 from tests.sim2d import box_room, cast
 
 ANGLES = np.radians(np.arange(-90, 90, 1.0))
@@ -54,7 +54,7 @@ def test_a_neighbour_match_is_accurate_and_a_far_one_is_refused():
 def intel_300(intel_head):
     # Every overlapping pair, the local map's too (min_gap 2: the default, 15, adds few in
     # the first 300 s; tests/test_pipeline_realdata.py checks the default on 400 s).
-    pipe = RobotPipeline("intel", PipelineConfig(neighbours=NeighbourConfig(min_gap=2)))
+    pipe = LaserMapping("intel", PipelineConfig(neighbours=NeighbourConfig(min_gap=2)))
     written = [r.stamp_written for r, _, _ in feed(pipe, intel_head.records, until=intel_head.records[0].stamp + 300.0)]
     return pipe, np.asarray(written)
 
@@ -66,7 +66,7 @@ def test_intel_with_neighbour_factors_is_the_batch_optimum(intel_300, data_dir):
     assert pipe.config.neighbours.enabled and pipe.config.neighbours.min_gap == 2
     # Every keyframe but a few has neighbours beside its anchor.
     assert report["neighbour_factors"] > len(pipe.graph)
-    assert sum(f.source == "lu-milios" for f in pipe.graph.factors + pipe._book.queued) == report["neighbour_factors"]
+    assert sum(f.source == "lu-milios" for f in pipe.graph.factors + pipe.loops.book.queued) == report["neighbour_factors"]
     inc, batch = pipe.graph.poses(fresh=True), pipe.graph.batch_poses()
     d = inc - batch
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
@@ -88,4 +88,4 @@ def test_loop_report(intel_300):
     assert r["in_graph"] == pipe.graph.loop_closures > 0
     assert r["accepted"] == r["in_graph"] + r["queued"] + r["removed"]
     assert r["precision"] >= 0.99
-    assert RobotPipeline("fresh").loop_report()["precision"] is None
+    assert LaserMapping("fresh").loop_report()["precision"] is None

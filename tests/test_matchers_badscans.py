@@ -75,8 +75,8 @@ def test_frontend_survives_bad_scans(name, room):
 
 @pytest.mark.parametrize("name", MATCHERS)
 def test_pipeline_keeps_going_through_bad_scans(name, room):
-    from pipelines.mapping2d import PipelineConfig, RobotPipeline
-    pipe = RobotPipeline("r1", PipelineConfig(laser=Laser2DConfig(matcher=name)))
+    from pipelines.mapping2d import PipelineConfig, LaserMapping
+    pipe = LaserMapping("r1", PipelineConfig(laser=Laser2DConfig(matcher=name)))
     bad = [np.zeros((0, 2)), room[0][:4], np.full((60, 2), 29.9), np.random.default_rng(1).uniform(-9, 9, (200, 2))]
     for k, pts in enumerate([room[0], *bad, room[1]]):
         out = pipe.add_scan(float(k), pts, (0.02 * k, 0.0, 0.0))

@@ -7,7 +7,7 @@ from frontends.scan2d import ranges_to_points
 from formats.carmen import OdomRecord
 from proto.errors import NotReady, TimeBackwards
 from evaluation.relations import load_relations, relation_error
-from pipelines.mapping2d import RobotPipeline
+from pipelines.mapping2d import LaserMapping
 
 pytestmark = pytest.mark.realdata
 
@@ -19,11 +19,14 @@ def _points(r, pipe):
 
 @pytest.fixture(scope="module")
 def run_head(intel_head):
-    pipe = RobotPipeline("intel")
+    pipe = LaserMapping("intel")
     outcomes = []
+    pipe.published = []   # the fused pose after each odometry message, once in the map frame
     for r in intel_head.records:
         if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+            out = pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
+            if out.in_map:
+                pipe.published.append(out.pose)
         else:
             outcomes.append(pipe.add_scan(r.stamp, _points(r, pipe), r.odom))
     return pipe, outcomes
@@ -49,10 +52,11 @@ def test_every_scan_gets_a_pose_and_beats_odometry(run_head, intel_head, data_di
 
 def test_published_pose_stays_close_to_the_graph_and_never_jumps(run_head):
     pipe, _ = run_head
-    fused = np.array(pipe.fused.poses)
+    fused = np.array(pipe.published)
     steps = np.hypot(*np.diff(fused[:, :2], axis=0).T)
     assert steps.max() < 0.3     # odometry at ~10 Hz moves < 0.1 m; corrections slide
-    _, pose, cov = pipe.latest_pose()
+    now = pipe.fused_pose()
+    pose, cov = now.pose, now.covariance
     _, traj = pipe.trajectory()
     assert np.hypot(*(pose[:2] - traj[-1, :2])) < 0.2
     assert np.all(np.linalg.eigvalsh(cov) > 0)
@@ -61,7 +65,7 @@ def test_published_pose_stays_close_to_the_graph_and_never_jumps(run_head):
 def test_time_going_backwards_is_refused_and_changes_nothing(run_head):
     pipe, _ = run_head
     n = len(pipe.graph.scans)
-    stamp, *_ = pipe.latest_pose()
+    stamp = pipe.fused_pose().stamp
     with pytest.raises(TimeBackwards):
         pipe.add_scan(stamp - 100.0, np.zeros((50, 2)), (0, 0, 0))
     with pytest.raises(TimeBackwards):
@@ -70,11 +74,10 @@ def test_time_going_backwards_is_refused_and_changes_nothing(run_head):
 
 
 def test_a_scan_before_any_odometry_is_not_ready():
-    pipe = RobotPipeline("fresh")
+    pipe = LaserMapping("fresh")
     with pytest.raises(NotReady):
         pipe.add_scan(1.0, np.zeros((50, 2)))
-    with pytest.raises(NotReady):
-        pipe.latest_pose()
+    assert pipe.fused_pose() is None   # no pose in the map frame yet
 
 
 def test_incremental_graph_is_the_batch_optimum(run_head):

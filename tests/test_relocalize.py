@@ -148,9 +148,9 @@ def test_config_is_strict():
 def test_intel_head_relocalizes_in_its_own_map(intel_head):
     """The offline pipeline's map of Intel's first 200 s; scans that were not keyframes, no prior."""
     from formats.carmen import feed
-    from pipelines.mapping2d import RobotPipeline
+    from pipelines.mapping2d import LaserMapping
 
-    pipe = RobotPipeline("intel")
+    pipe = LaserMapping("intel")
     scans, keyframe = [], []
     for _, pts, out in feed(pipe, intel_head.records, until=intel_head.records[0].stamp + 200.0):
         keyframe.append(out.keyframe is not None)

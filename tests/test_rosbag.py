@@ -15,7 +15,8 @@ from formats.carmen import CarmenLog, ScanRecord, read_carmen
 from service.cli import app
 from proto.errors import BadInput, DataError
 from evaluation.relations import read_tum
-from client.replay import _odometry, _scan, query_trajectory, replay_carmen
+from service.replay import _odometry, _scan, replay_carmen
+from client.robot import query_trajectory
 from formats.rosbag import (_Writer, cloud_points, read_bag, read_bag_clouds, write_cloud_bag,
     write_ros1_bag, write_ros2_bag)
 from service.server import ZenlocService

@@ -12,7 +12,8 @@ from proto.models import ErrorReply, RelocalizeResult2D
 from service.cli import relations_within
 from proto.errors import BadInput
 from evaluation.relations import load_relations, relation_error
-from client.replay import query_one, replay_carmen
+from client.robot import query_one
+from service.replay import replay_carmen
 from service.server import ZenlocService
 from client.session import loopback_pair, open_session
 from service.store import read_map

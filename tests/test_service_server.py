@@ -281,7 +281,7 @@ def test_stop_is_idempotent_and_refuses_late_input(harness):
 
 def test_wait_for_service_needs_a_subscriber_for_each_publisher(harness):
     from proto.errors import ServiceUnavailable
-    from client.replay import wait_for_service
+    from client.robot import wait_for_service
 
     h = harness()
     with h.client.declare_publisher(keys.odom("r1")) as ours, h.client.declare_publisher("elsewhere/x") as other:

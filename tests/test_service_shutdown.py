@@ -16,7 +16,7 @@ import pytest
 
 from proto import keys, wire
 from proto.models import PoseEstimate2D, ServiceStatus
-from client.replay import query_one
+from client.robot import query_one
 from client.session import ZenohSettings, free_port, open_session
 from tests.test_service_support import harness, odom, slow_for_some, wait_until  # noqa: F401
 
@@ -33,7 +33,7 @@ def test_embedding_process_exits_cleanly_with_process_workers():
     done = _python("""
         import time
         from proto import keys, wire
-        from client.replay import wait_for_service
+        from client.robot import wait_for_service
         from service.server import ZenlocService
         from client.session import loopback_pair, open_session
         from tests.test_service_support import Collector, odom, scan

@@ -19,8 +19,8 @@ import zenoh
 from proto import keys, wire
 from proto.errors import ProtoError
 from proto.models import ErrorReply, LaserScan2D, Odometry2D, Pose2D
-from pipelines.mapping2d import RobotPipeline
-from client.replay import wait_for_service
+from pipelines.mapping2d import LaserMapping
+from client.robot import wait_for_service
 from service.server import ZenlocService
 from client.session import loopback_pair, open_session
 
@@ -215,7 +215,7 @@ def harness():
 # --------------------------------------------------------------------------- pipelines
 
 
-class SlowPipeline(RobotPipeline):
+class SlowPipeline(LaserMapping):
     """A real pipeline that takes ``delay`` s per message (module level: picklable)."""
 
     delay = 0.05
@@ -229,19 +229,19 @@ class SlowPipeline(RobotPipeline):
         return super().add_scan(stamp, points, odom_pose)
 
 
-def slow_for_some(name: str) -> RobotPipeline:
+def slow_for_some(name: str) -> LaserMapping:
     """Robots named slow* get a SlowPipeline, the others a normal one."""
-    return SlowPipeline(name) if name.startswith("slow") else RobotPipeline(name)
+    return SlowPipeline(name) if name.startswith("slow") else LaserMapping(name)
 
 
-class CrashingPipeline(RobotPipeline):
+class CrashingPipeline(LaserMapping):
     """Raises a non-ZenlocError on every scan (a bug in the pipeline)."""
 
     def add_scan(self, stamp, points, odom_pose=None):
         raise RuntimeError("boom")
 
 
-def crashing(name: str) -> RobotPipeline:
+def crashing(name: str) -> LaserMapping:
     return CrashingPipeline(name)
 
 
@@ -249,7 +249,7 @@ def crashing(name: str) -> RobotPipeline:
 RECORDED: dict[str, list[tuple[str, float]]] = {}
 
 
-class RecordingPipeline(RobotPipeline):
+class RecordingPipeline(LaserMapping):
     """Records the order in which odometry and scans reach the pipeline."""
 
     def add_odometry(self, stamp, pose):

@@ -7,7 +7,8 @@ import pytest
 
 from proto import keys, wire
 from proto.models import ErrorReply, Odometry2D, PoseEstimate2D, RelocalizeResult2D
-from client.replay import query_one, replay_messages
+from client.robot import query_one
+from client.replay import replay_messages
 from service.server import ZenlocService
 from client.session import loopback_pair, open_session
 from tests.sim3d import flat, simulate_drive, simulate_sweep

@@ -9,7 +9,7 @@ import pytest
 from proto import keys, wire
 from proto.models import ExploreTarget, Path2D, TraversabilityMap, Trajectory2D
 from proto.errors import BadInput
-from client.replay import query_one
+from client.robot import query_one
 from service.server import ZenlocService
 from client.session import loopback_pair, open_session
 from tests.explore_sim import SimRobot, Wheels, coverage, explore

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from proto.factors import RelativePoseFactor
-from formats.carmen import OdomRecord, feed
-from service.durable import durable_pipeline
-from pipelines.durable import snapshot
+from formats.carmen import OdomRecord
 from proto.errors import DataError, ServiceUnavailable
 from evaluation.relations import load_relations, relation_error
 from pipelines.mapping2d import PipelineConfig
 from pipelines.records import KeyframeRow, ScanBatch, ScanRow
+from service.replay import _scan
 from service.store import SQLiteStore, read_map, robot_store_path, stored_robots
+from service.workers import PipelineSettings, RobotHost
 
 
 def _batch(i, kf=True):
@@ -69,9 +69,18 @@ def test_not_a_map(tmp_path):
         read_map(tmp_path / "missing.zlmap")
 
 
-def _feed(pipe, records):
-    for _ in feed(pipe, records):
-        pass
+def _durable(config, data_dir) -> RobotHost:
+    """A robot of ``zenloc serve --data-dir DATA_DIR`` as its worker holds it: restored from, and
+    journaled to, DATA_DIR/intel.zlmap."""
+    return RobotHost("intel", PipelineSettings(mapping=config, data_dir=str(data_dir)))
+
+
+def _feed(host, records):
+    for r in records:
+        if isinstance(r, OdomRecord):
+            host.add_odometry(r.stamp, r.x, r.y, r.theta)
+        else:
+            host.add(_scan(r, "laser"))
 
 
 @pytest.mark.realdata
@@ -79,22 +88,25 @@ def test_restart_in_the_middle_resumes_the_same_map(tmp_path, intel_head, data_d
     cfg = PipelineConfig()
     records = [r for r in intel_head.records if r.stamp - intel_head.records[0].stamp < 250]
     cut = len(records) // 2
-    whole = durable_pipeline(cfg, str(tmp_path / "a"), "intel")
-    _feed(whole, records)
-    first = durable_pipeline(cfg, str(tmp_path / "b"), "intel")
-    _feed(first, records[:cut])
+    whole_host = _durable(cfg, tmp_path / "a")
+    _feed(whole_host, records)
+    whole = whole_host.pipeline
+    first_host = _durable(cfg, tmp_path / "b")
+    _feed(first_host, records[:cut])
+    first = first_host.pipeline
     n_kf, n_f, n_s = len(first.keyframes), len(first.graph.factors), len(first.graph.scans)
-    first.store.close()  # what a kill leaves: the committed transactions
+    first_host.close()  # what a kill leaves: the committed transactions
     stored = read_map(robot_store_path(tmp_path / "b", "intel"))
     assert (len(stored.keyframes), len(stored.factors), len(stored.scans)) == (n_kf, n_f, n_s)
 
-    queued = [(f.from_key, f.to_key, f.kind) for f in first._book.queued]  # accepted, not yet in the graph
-    second = durable_pipeline(cfg, str(tmp_path / "b"), "intel")
+    queued = [(f.from_key, f.to_key, f.kind) for f in first.loops.book.queued]  # accepted, not yet in the graph
+    second_host = _durable(cfg, tmp_path / "b")
+    second = second_host.pipeline
     assert len(second.keyframes) == n_kf and len(second.graph.scans) == n_s
-    assert [(f.from_key, f.to_key, f.kind) for f in second._book.queued] == queued
+    assert [(f.from_key, f.to_key, f.kind) for f in second.loops.book.queued] == queued
     np.testing.assert_allclose(second.graph.poses(), first.graph.poses(), atol=1e-3)
     last_scan = stored.last_scan_stamp
-    _feed(second, [r for r in records[cut:] if r.stamp > last_scan])
+    _feed(second_host, [r for r in records[cut:] if r.stamp > last_scan])
     st_a, pa = whole.trajectory()
     st_b, pb = second.trajectory()
     np.testing.assert_array_equal(st_a, st_b)
@@ -104,10 +116,10 @@ def test_restart_in_the_middle_resumes_the_same_map(tmp_path, intel_head, data_d
     ea, eb = relation_error(written, pa, rel[keep]), relation_error(written, pb, rel[keep])
     assert eb.trans.mean() <= 1.05 * ea.trans.mean() + 1e-3
     # and the whole run is on disk as it is in memory
-    whole.store.close()
+    whole_host.close()
     again = read_map(robot_store_path(tmp_path / "a", "intel"))
     assert len(again.scans) == len(st_a) and len(again.factors) == len(whole.graph.factors)
-    m = snapshot(second)
+    m = second.snapshot()
     assert len(m.keyframes) == len(second.keyframes)
 
 

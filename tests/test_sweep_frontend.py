@@ -7,7 +7,7 @@ from proto.se2 import between, wrap
 from frontends.spin_geometry import from_message
 from frontends.sweep3d import SweepFrontend
 from proto.models import Odometry2D
-from pipelines.sweeps import SweepPipeline
+from pipelines.sweeps import SweepMapping
 from tests.sim3d import corridor, flat, open_field, simulate_drive, simulate_sweep
 
 
@@ -92,7 +92,7 @@ def test_mostly_empty_sweep_is_flagged_sparse():
 
 
 def test_pipeline_keeps_the_trajectory_consistent(room_drive):
-    pipe = SweepPipeline("sim")
+    pipe = SweepMapping("sim")
     msgs = [Odometry2D(stamp=float(t), x=float(p[0]), y=float(p[1]), theta=float(p[2]))
             for t, p in zip(room_drive.odom_stamps, room_drive.odom_poses)] + list(room_drive.sweeps)
     msgs.sort(key=lambda m: (m.stamp, not isinstance(m, Odometry2D)))
@@ -109,5 +109,6 @@ def test_pipeline_keeps_the_trajectory_consistent(room_drive):
     odo = np.hypot(*(room_drive.odom_at(stamps)[:, :2] - truth[:, :2]).T)
     assert np.sqrt(np.mean(err ** 2)) < 0.03 and err.max() < 0.2 * odo.max()
     # the published pose follows odometry between sweeps, with a covariance
-    stamp, pose, cov = pipe.fused.latest
+    now = pipe.fused_pose()
+    stamp, pose, cov = now.stamp, now.pose, now.covariance
     assert np.hypot(*(pose[:2] - room_drive.truth_at(stamp)[:2])) < 0.05 and np.all(np.linalg.eigvalsh(cov) > 0)

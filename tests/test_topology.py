@@ -19,7 +19,7 @@ from proto import keys, wire
 from proto.models import Odometry2D, PoseEstimate2D, RobotStatus, ServiceStatus
 from service.certs import make_certificates
 from proto.errors import ServiceUnavailable
-from client.replay import query_one, wait_for_service
+from client.robot import query_one, wait_for_service
 from client.session import TlsSettings, ZenohSettings, free_port, open_session
 from tests.test_service_support import Collector, wait_until
 
@@ -190,7 +190,7 @@ def test_router_rate_limit_caps_a_flood_per_robot_session():
 def test_robots_connecting_to_the_service_directly_get_the_same_rules(tmp_path):
     """`zenloc serve --users FILE`: no router, the service's own session logs robots in and
     enforces the per-robot rules."""
-    from service.access import AccessControl
+    from client.access import AccessControl
     from service.server import ZenlocService
     from tests.test_service_support import BLOCK, odom
 

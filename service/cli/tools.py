@@ -1,9 +1,4 @@
-"""The output commands of the ``zenloc`` CLI (registered by service/cli.py):
-
-    zenloc map export FILE.zlmap [--png OUT.png] [--g2o OUT.g2o] [--tum OUT.tum] [--kitti OUT.kitti]
-    zenloc graph optimize IN.g2o OUT.g2o [--robust]
-    zenloc plot TRAJ [--reference REF.tum] [--map MAP.png|FILE.zlmap] [--out plot.png]
-"""
+"""zenloc register, graph optimize, plot: point clouds, g2o pose graphs, trajectory plots."""
 
 from __future__ import annotations
 
@@ -12,89 +7,65 @@ from typing import Optional
 
 import numpy as np
 import typer
+from rich.table import Table
 
-from service.cli import TRAJECTORY_FORMAT_HELP, _handled, _need_file, _progress, _read_trajectory, _write_trajectory, console
 from proto.errors import BadInput, DataError
+from service.cli.common import (TRAJECTORY_FORMAT_HELP, app, console, err_console, graph_app, _handled, _need_file,
+                                _progress, _read_trajectory, _write_json)
+from service.cli.maps import _occupancy, _read_map
 
-def _read_map(path: Path):
-    from service.store import read_map  # noqa: PLC0415
-
-    return read_map(_need_file(path, "map file"))
-
-
-def _occupancy(m, resolution: float, update):
-    from maps.occupancy import OccupancyConfig  # noqa: PLC0415
-
-    from pipelines.records import map_occupancy  # noqa: PLC0415
-
-    try:
-        return map_occupancy(m, OccupancyConfig(resolution=resolution), progress=update)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
+app.add_typer(graph_app, name="graph")
 
 
-def _write(path: Path, data: bytes | str) -> None:
-    try:
-        path.write_bytes(data) if isinstance(data, bytes) else path.write_text(data)
-    except OSError as exc:
-        raise DataError(f"cannot write {path}: {exc}") from None
+def _matrix_table(title: str, m: np.ndarray, columns: tuple[str, ...] = (), fmt: str = "{:.6g}") -> Table:
+    table = Table(title=title, show_header=bool(columns))
+    for c in columns or ("",) * m.shape[1]:
+        table.add_column(c, justify="right")
+    for row in m:
+        table.add_row(*(fmt.format(v) for v in row))
+    return table
 
 
-def register(app: typer.Typer, map_app: typer.Typer) -> None:
-    graph_app = typer.Typer(help="Pose graphs in g2o files: optimize one with zenloc's batch solver.",
-                            no_args_is_help=True)
-    app.add_typer(graph_app, name="graph")
-    map_app.command("export")(map_export)
-    graph_app.command("optimize")(graph_optimize)
-    app.command("plot")(plot)
-
-
-def map_export(
-    path: Path = typer.Argument(..., metavar="FILE.zlmap", help="a saved map (zenloc map save, --map-out, --data-dir)"),
-    png: Optional[Path] = typer.Option(None, "--png", help="occupancy grid PNG (and map_server's YAML beside it)"),
-    g2o: Optional[Path] = typer.Option(None, "--g2o", help="the pose graph: keyframes and factors (information "
-                                       "= inverse covariance)"),
-    tum: Optional[Path] = typer.Option(None, "--tum", help="every scan's pose, TUM"),
-    kitti: Optional[Path] = typer.Option(None, "--kitti", help="every scan's pose, KITTI"),
-    resolution: float = typer.Option(0.05, "--resolution", help="m per occupancy cell"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
+@app.command()
+def register(
+    source: str = typer.Argument(..., metavar="SOURCE", help="PLY or PCD file, or BAG[:TOPIC] (its first "
+                                 "PointCloud2)"),
+    target: str = typer.Argument(..., metavar="TARGET", help="the same kinds"),
+    zlock: bool = typer.Option(False, "--zlock", help="robot scans on a flat floor, z up: x, y, yaw only"),
+    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: GICP correspondence "
+                                                 "distance (z-lock: its finest stage)"),
+    guess: str = typer.Option("0,0,0", "--guess", help="x,y,theta (m, rad): the source's pose in the "
+                              "target's frame to start from"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="write the result as JSON"),
 ) -> None:
-    """Write a saved map's occupancy grid, pose graph and trajectory for other tools."""
+    """Register SOURCE onto TARGET; print the transform (source -> target) and its covariance."""
     with _handled():
-        if not any((png, g2o, tum, kitti)):
-            raise BadInput("nothing to export: give --png, --g2o, --tum and/or --kitti")
-        from graph.g2o import write_g2o  # noqa: PLC0415
+        from formats.clouds import load_cloud, register_clouds  # noqa: PLC0415
 
-        from pipelines.records import map_posegraph, map_trajectory  # noqa: PLC0415
-
-        m = _read_map(path)
-        if not m.keyframes:
-            raise DataError(f"{path} has no keyframes")
-        done = []
-        if g2o is not None:
-            g = map_posegraph(m)
-            try:
-                write_g2o(g2o, g)
-            except OSError as exc:
-                raise DataError(f"cannot write {g2o}: {exc}") from None
-            done.append(f"{g.num_poses} poses, {g.num_edges} edges -> {g2o}")
-        if tum is not None or kitti is not None:
-            stamps, poses = map_trajectory(m)
-            for out, fmt in ((tum, "tum"), (kitti, "kitti")):
-                if out is not None:
-                    _write_trajectory(out, stamps, poses, fmt)
-                    done.append(f"{len(stamps)} poses -> {out}")
-        if png is not None:
-            beams = sum(len(k.points) for k in m.keyframes)
-            with _progress(beams, "occupancy grid", progress and beams > 200_000, unit="beam samples") as update:
-                grid = _occupancy(m, resolution, update)
-            _write(png, grid.to_png())
-            _write(png.with_suffix(".yaml"), grid.map_server_yaml(png.name))
-            h, w = grid.shape
-            done.append(f"{w} x {h} cells at {resolution:g} m -> {png} (+ {png.with_suffix('.yaml').name})")
-        console.print(f"{path}: robot {m.robot}\n  " + "\n  ".join(done), highlight=False)
+        try:
+            start = [float(v) for v in guess.split(",")]
+        except ValueError:
+            start = []
+        if len(start) != 3 or not np.isfinite(start).all():
+            raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
+        reg = register_clouds(load_cloud(source), load_cloud(target), zlock=zlock, max_distance=max_distance,
+                              guess=start)
+        console.print(_matrix_table(f"{reg.method}: {source} in {target}'s frame", reg.transform))
+        console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
+                                    "{:.3g}"))
+        console.print(f"fitness {reg.fitness:.3f}, inlier RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s",
+                      highlight=False)
+        if reg.rejected:
+            err_console.print(f"registration refused ({reg.rejected}): the guess is returned", highlight=False)
+        if json_out is not None:
+            _write_json(json_out, {"source": source, "target": target, "method": reg.method,
+                                   "transform": reg.transform.tolist(), "covariance": reg.covariance.tolist(),
+                                   "axes": list(reg.axes), "fitness": reg.fitness, "rmse": reg.rmse,
+                                   "covariance_model": reg.covariance_model, "seconds": reg.seconds,
+                                   "rejected": reg.rejected})
 
 
+@graph_app.command("optimize")
 def graph_optimize(
     source: Path = typer.Argument(..., metavar="IN.g2o", help="g2o (or TORO .graph) pose graph, 2D or 3D"),
     out: Path = typer.Argument(..., metavar="OUT.g2o", help="the optimized graph"),
@@ -131,6 +102,7 @@ def graph_optimize(
                       f"{r.seconds['total']:.2f} s -> {out}", highlight=False)
 
 
+@app.command("plot")
 def plot(
     trajectory: Path = typer.Argument(..., metavar="TRAJ", help="trajectory (TUM or KITTI)"),
     reference: Optional[Path] = typer.Option(None, "--reference", help="ground truth / reference trajectory"),

@@ -1,0 +1,226 @@
+"""The loop closer: which older keyframes a new one may close a loop with, how wide to search
+each, what the verified loops are worth, and when they go into the graph.
+
+    new keyframe (pose, marginal) ─► plan: candidates (drift radius, covariance gate) and a
+        search window each (from the graph's own relative covariance; a global search when
+        the robot went long without a loop)
+    ─► verify(j, guess, window): the frontend's matcher (given by the pipeline; graph/ knows
+        no scans) ─► consistency: a large correction waits for a second, agreeing loop
+    ─► queued ─► batch(): into the graph every ``batch`` keyframes
+    ─► after_update(): the keyframe's marginal kept (the next gates' bound); every
+        ``audit_every`` keyframes a truncated-least-squares check takes out loops the
+        optimum disagrees with
+
+Cartographer's constraint builder is the model: the global side decides what to match
+and what a match is worth, the local side matches.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Optional, Protocol
+
+import numpy as np
+
+from graph.loops import (ConsistencyConfig, LoopBook, LoopConsistency, LoopSearchConfig, loop_candidates,
+                         nearest_rows, overlap_gate, search_window, tls_outliers)
+from graph.pose_graph import PoseGraph2D
+from proto.factors import RelativePoseFactor
+from proto.se2 import adjoint, between, inverse
+
+__all__ = ["LoopCloser", "Verdict", "Verify"]
+
+Window = Optional[tuple[float, float]]
+
+
+class Verdict(Protocol):
+    """What a verification says (frontends.loop_closure.LoopVerdict is one)."""
+
+    accepted: bool
+    factor: Optional[RelativePoseFactor]
+    score: float
+
+
+#: verify(row_j, guess (pose of the new keyframe in j's frame), window) -> Verdict;
+#: ``window`` (m, rad) asks for a search that wide, None for the matcher's default
+Verify = Callable[[int, np.ndarray, Window], Verdict]
+
+
+class LoopCloser:
+    """One robot's loop search and its record (``book``); rows are keyframe indices."""
+
+    def __init__(self, search: LoopSearchConfig, consistency: ConsistencyConfig, *, batch: int = 5,
+                 extra_updates: int = 2):
+        self.config = search
+        self.consistency = LoopConsistency(consistency)
+        self.batch_every = batch
+        self.extra_updates = extra_updates
+        self.book = LoopBook()
+        self.path: list[float] = []      # path length travelled at each keyframe (m)
+        self.accepted = 0
+        self.rejected = 0
+        self.log: list | None = None      # set to a list to record every verification
+
+    # -- state kept per keyframe ------------------------------------------------------------------
+    def add_keyframe_path(self, step: float) -> None:
+        self.path.append((self.path[-1] if self.path else 0.0) + step)
+
+    def queue(self, factor: RelativePoseFactor, neighbour: bool = False) -> None:
+        """An accepted factor to an older keyframe (a loop, a Lu-Milios link): it joins the graph
+        with the next batch."""
+        self.book.queued.append(factor)
+        if neighbour:
+            self.book.neighbour_factors += 1
+
+    def take_batch(self, keyframes: int) -> list[RelativePoseFactor]:
+        """The queued factors, if this keyframe count is a batch point. One iSAM2 update for the
+        keyframe, its chain link and the loops found since: each re-eliminates the Bayes tree
+        from its old end to the root, and several share most of that path (full Intel: backend
+        p99 60 ms with neighbours unbatched, see benchmarks/bench_backend.py)."""
+        if self.book.queued and keyframes % self.batch_every == 0:
+            out, self.book.queued = self.book.queued, []
+            return out
+        return []
+
+    def after_update(self, graph: PoseGraph2D, key: int, keyframes: int) -> Optional[np.ndarray]:
+        """Keep the new keyframe's marginal (``marginal``: after the update) and, at audit points,
+        take out loops the optimum rejects; returns the keyframe's marginal afterwards."""
+        marginal = graph.marginal_covariance(key)
+        self.book.marginals.append(marginal)
+        cc = self.consistency.config
+        if cc.audit_every and keyframes % cc.audit_every == 0:
+            err, loops = graph.residuals("loop")
+            out = tls_outliers(err, loops, cc.audit_chi2)
+            if out:
+                graph.remove_factors(out, iterations=self.extra_updates)
+                self.book.removed += len(out)
+                marginal = graph.marginal_covariance(key)
+        return marginal
+
+    def restore(self, graph: PoseGraph2D, queued: list[RelativePoseFactor]) -> None:
+        """The state after a restart: the stored queue, every keyframe's marginal now, the path."""
+        self.book = LoopBook(queued=list(queued))
+        self.book.marginals = [graph.marginal_covariance(k) for k in graph.keys]
+        poses = graph.poses()
+        steps = np.hypot(*np.diff(poses[:, :2], axis=0).T) if len(poses) > 1 else np.zeros(0)
+        self.path = list(np.concatenate([[0.0], np.cumsum(steps)]))
+
+    # -- the search ----------------------------------------------------------------------------
+    def plan(self, row: int, poses: np.ndarray, cov: np.ndarray, graph: PoseGraph2D,
+             keys: list[int]) -> list[tuple[int, Window]]:
+        """(row j, search window) to verify for keyframe ``row`` (its pose poses[row], marginal
+        ``cov``; not in the graph yet). ``keys``: the graph key of each row."""
+        book = self.book
+        cfg = self.config
+        path = np.asarray(self.path)
+        # (row, search window): None is the verifier's default (ICP, then correlative).
+        plan: list[tuple[int, Window]] = [(j, None) for j in loop_candidates(poses, path, row, cfg)]
+        end = row - cfg.min_separation
+        if cfg.gate and end > 0:
+            # Beside the radius: older keyframes the graph's uncertainty allows, and for each
+            # the window the gate spans (a global search where it is wider than the default).
+            radius_rows = [j for j, _ in plan]
+            extra = nearest_rows(poses, row, end, cfg.gate_radius, cfg.gated_candidates, cfg.spacing, radius_rows)
+            exact_left, wide_left = 1, 1     # joint marginals and global searches per keyframe
+            for j in radius_rows + extra:
+                rel = between(poses[j], poses[row])
+                A = adjoint(inverse(rel))
+                # Var(k - j) <= 2 (Var j + Var k): a bound from the marginals, no solve.
+                rel_cov = 2.0 * (A @ book.marginals[j] @ A.T + cov)
+                if j in extra and overlap_gate(rel, rel_cov, cfg.overlap) > cfg.gate_chi2:
+                    continue
+                wx, wt = search_window(rel_cov, cfg.gate_chi2)
+                wide = wx > cfg.local_window_xy or wt > cfg.local_window_theta
+                if wide and exact_left:
+                    # The bound is loose: the graph's own relative covariance (iSAM2's joint
+                    # marginal of j and the anchor, carried along the new link).
+                    exact_left -= 1
+                    B = adjoint(inverse(between(poses[row - 1], poses[row])))
+                    rel_cov = B @ graph.relative_covariance(keys[j], keys[row - 1]) @ B.T \
+                        + (cov - B @ book.marginals[row - 1] @ B.T)
+                    if j in extra and overlap_gate(rel, rel_cov, cfg.overlap) > cfg.gate_chi2:
+                        continue
+                    wx, wt = search_window(rel_cov, cfg.gate_chi2)
+                    wide = wx > cfg.local_window_xy or wt > cfg.local_window_theta
+                elif wide:
+                    wide = False     # only the graph's own covariance opens a wide window
+                window = None
+                if wide and wide_left:
+                    wide_left -= 1
+                    window = (min(max(wx, cfg.local_window_xy), cfg.global_window_xy),
+                              min(max(wt, cfg.local_window_theta), cfg.global_window_theta))
+                if j in extra:
+                    plan.append((j, window))
+                    book.gated += 1
+                elif window is not None:
+                    plan = [(i, window if i == j else w) for i, w in plan]
+        if (path[row] - book.last_loop_path > cfg.global_after and row - book.last_global_row >= cfg.global_every
+                and not any(w is not None for _, w in plan)):
+            # Long without a loop: the drift may exceed what the default search reaches.
+            pick = [j for j, _ in plan] or nearest_rows(poses, row, end, cfg.gate_radius, 1, cfg.spacing)
+            if pick:
+                window = (cfg.global_window_xy, cfg.global_window_theta)
+                plan = [(i, w) for i, w in plan if i != pick[0]] + [(pick[0], window)]
+        return plan
+
+    def close(self, row: int, poses: np.ndarray, cov: np.ndarray, graph: PoseGraph2D, keys: list[int],
+              verify: Verify, stamp: float = 0.0) -> tuple[list[RelativePoseFactor], int]:
+        """Loop factors for keyframe ``row`` safe to add (verified, and consistent or small), and
+        the number of candidates rejected; the accepted ones are queued for the next batch."""
+        book = self.book
+        factors: list[RelativePoseFactor] = []
+        rejected = 0
+        expired_before = self.consistency.expired
+        for j, window in self.plan(row, poses, cov, graph, keys):
+            guess = between(poses[j], poses[row])
+            verdict = verify(j, guess, window)
+            book.verified += 1
+            if window is not None:
+                book.last_global_row = row
+                if np.isfinite(verdict.score):   # ICP from the guess failed: the wide search ran
+                    book.global_searches += 1
+                    book.global_accepted += int(verdict.accepted)
+            if verdict.accepted:
+                factors.extend(self.consistency.offer(verdict.factor, poses, row))
+            else:
+                rejected += 1
+            if self.log is not None:
+                self.log.append((stamp, keys[j], keys[row], guess, verdict))
+        if factors:
+            book.last_loop_path = float(self.path[row])
+        rejected += self.consistency.expired - expired_before
+        self.accepted += len(factors)
+        self.rejected += rejected
+        book.queued.extend(factors)
+        return factors, rejected
+
+    def timed(self, name: str, t0: float) -> float:
+        """Record ``time.perf_counter() - t0`` (ms) in the book's ``<name>_ms`` list; returns now."""
+        now = time.perf_counter()
+        getattr(self.book, f"{name}_ms").append((now - t0) * 1e3)
+        return now
+
+    # -- the record --------------------------------------------------------------------------------
+    def report(self, graph: PoseGraph2D) -> dict:
+        """Loop closures so far: accepted (factors in the graph), rejected (failed verification
+        or expired unconfirmed), pending (awaiting confirmation), and precision: the fraction
+        of loop factors the current solution violates by no more than 20 cm and 1 deg (None
+        without loops). Computing it refreshes the estimate (O(keyframes))."""
+        book = self.book
+        trans, rot, _ = graph.violations("loop")
+        ok = (trans <= 0.20) & (rot <= np.radians(1.0))
+        return {
+            "accepted": self.accepted,
+            "rejected": self.rejected + book.removed,
+            "pending": len(self.consistency.pending),
+            "precision": float(ok.mean()) if len(ok) else None,
+            "violated": int((~ok).sum()),
+            "in_graph": len(trans),
+            "queued": sum(f.kind == "loop" for f in book.queued),   # accepted, waiting for the next batched update
+            "removed": book.removed,             # taken out again by the periodic TLS check
+            "verified": book.verified,
+            "gated": book.gated,
+            "global_searches": book.global_searches,
+            "global_accepted": book.global_accepted,
+            "neighbour_factors": book.neighbour_factors,
+        }
