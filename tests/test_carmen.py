@@ -47,9 +47,9 @@ def test_plain_and_gz_and_bad_lines(tmp_path):
             "FLASER 3 1.0 2.0 3.0 0 0 0 0 0 0 1.1 host 0\n")
     p = tmp_path / "a.clf"
     p.write_text(text)
-    log = read_carmen(p)
+    log = read_carmen(p, fov_deg=2.0)  # 3 beams is no SICK mode: the field of view must be stated
     assert isinstance(log.records[0], OdomRecord) and isinstance(log.records[1], ScanRecord)
     bad = tmp_path / "b.clf.bz2"
     bad.write_bytes(bz2.compress(b"FLASER 3 1.0 2.0\n"))
-    with pytest.raises(LogFormatError):
+    with pytest.raises(LogFormatError):  # no readable line at all
         read_carmen(bad)
