@@ -91,7 +91,7 @@ def _sick_modes() -> dict[int, float]:
     out: dict[int, float] = {}
     for fov in (180.0, 100.0):
         for step in (1.0, 0.5, 0.25):
-            steps = int(round(fov / step))
+            steps = round(fov / step)
             out[steps] = fov        # even: n steps of fov / n, the last end left out
             out[steps + 1] = fov    # odd: n - 1 steps, both ends included
     return out
@@ -359,7 +359,7 @@ def _int(tok: str, what: str, lo: int, hi: int) -> int:
     return n
 
 
-def _ranges(tokens: list[str], kind: str) -> np.ndarray:
+def _ranges(tokens: list[str]) -> np.ndarray:
     try:
         r = np.asarray(tokens, dtype=np.float32)
     except ValueError:
@@ -397,7 +397,7 @@ def _parse(parts: list[str], lineno: int) -> _Line:
             raise _Bad(f"{kind} line has no beam count")
         n = _int(parts[1], "beam count", 1, MAX_BEAMS)
         _size(parts, 9 + n, 11 + n, kind, f"{n} beams, 6 pose values and a stamp")
-        ranges = _ranges(parts[2 : 2 + n], kind)
+        ranges = _ranges(parts[2 : 2 + n])
         pose = tuple(_num(v, "pose value") for v in parts[2 + n : 8 + n])
         text = parts[8 + n]
         return _Line(lineno, kind, text, _num(text, "stamp"), ranges=ranges, pose=pose)
@@ -415,7 +415,7 @@ def _parse(parts: list[str], lineno: int) -> _Line:
     tail = 12 if robot else 1
     _size(parts, k + tail, k + tail + 2, kind, f"{n} beams, {m} remissions" + (", poses" if robot else "")
           + " and a stamp")
-    ranges = _ranges(parts[9 : 9 + n], kind)
+    ranges = _ranges(parts[9 : 9 + n])
     line = _Line(lineno, kind, parts[k + tail - 1], _num(parts[k + tail - 1], "stamp"), ranges=ranges,
                  header=(start, fov, res, rmax))
     if robot:
@@ -433,7 +433,7 @@ def _count_geometry(n: int, fov_deg: float | None) -> tuple[float, float] | None
     if n % 2 == 0:  # CARMEN's old convention: n steps of fov / n from -fov / 2 (180 beams: -90..89 deg)
         return -rad / 2, rad / n
     if n == 1:
-        return 0.0, rad if rad <= MAX_ANGLE_INCREMENT else MAX_ANGLE_INCREMENT
+        return 0.0, min(rad, MAX_ANGLE_INCREMENT)
     return -rad / 2, rad / (n - 1)  # both ends included
 
 
@@ -569,8 +569,9 @@ def read_carmen(path: str | Path, max_seconds: float | None = None, *, fov_deg: 
         kept = []
         for it in items:
             if it.kind == chosen and geometry[len(it.ranges)] is None:
-                fault = (it.lineno, f"{chosen}: {len(it.ranges)} beams, a count of unknown field of view "
-                         f"(the others have {sorted(n for n, g in geometry.items() if g)})")
+                known = sorted(n for n, g in geometry.items() if g)
+                reason = f"{chosen}: {len(it.ranges)} beams, a count of unknown field of view (the others have {known})"
+                fault = (it.lineno, reason)
                 if strict:
                     raise LogFormatError(f"{path.name}:{fault[0]}: {fault[1]}")
                 faults.append(fault)

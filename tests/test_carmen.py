@@ -392,7 +392,7 @@ def test_leading_zero_repair_in_a_log(tmp_path):
     """Intel's damage: .845370 written for .084537; motion gets the repaired stamp, reports the written one."""
     scan = ["10.883866", "11.845370", "11.244112", "11.444983", "11.645000", "11.845001", "12.045000", "12.245000"]
     odom = [f"{float(s) - 0.05:.6f}" for s in ["10.883866", "11.084537"] + scan[2:]]
-    path, hits = clocked_log(tmp_path / "a.clf", scan, odom)
+    path, _ = clocked_log(tmp_path / "a.clf", scan, odom)
     log = read_carmen(path)
     assert log.repaired_stamps == 1 and log.stamp_glitches == 0 and log.bad_lines == 0
     assert log.scans[1].stamp == pytest.approx(11.084537) and log.scans[1].stamp_written == 11.84537
@@ -486,6 +486,13 @@ def test_plain_and_gz_and_bad_lines(tmp_path):
     log = read_carmen(p, fov_deg=2.0)  # 3 beams is no SICK mode: the field of view must be stated
     assert isinstance(log.records[0], OdomRecord) and isinstance(log.records[1], ScanRecord)
     assert log.scans[0].angle_increment == float(np.float32(math.radians(1.0)))
+
+
+def test_nan_inf_and_negative_ranges_are_no_return(tmp_path):
+    p = tmp_path / "a.clf"
+    p.write_text("FLASER 5 1.0 nan inf -1.0 2.0 0 0 0 0 0 0 1.1 host 0\n")
+    s = read_carmen(p, fov_deg=4.0).scans[0]
+    assert s.ranges.tolist() == [1.0, 0.0, 0.0, 0.0, 2.0] and s.ranges.dtype == np.float32
 
 
 def test_max_seconds_cuts_at_the_first_record_beyond(tmp_path):
