@@ -1,18 +1,46 @@
 #!/usr/bin/env bash
-# Creates .venv/ in the repository root and installs zenloc with its test tools.
-# Idempotent: a second run only checks that everything is there.
+# Creates .venv/ in the repository root and installs zenloc (editable) with the service and its
+# test tools; installs the system library open3d needs (libusb-1.0) through apt when missing.
+# Idempotent: a second run only checks that everything is there. Prints what it installed.
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
+step() { printf '  %-34s' "$1"; }
+ok() { printf '%s\n' "${1:-ok}"; }
+
+echo "zenloc setup in $(pwd)"
 # open3d loads libusb-1.0 at import time
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
+step "system library libusb-1.0"
+if ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
+  ok "present"
+else
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+  { $SUDO apt-get install -y -q libusb-1.0-0 || { $SUDO apt-get update -q && $SUDO apt-get install -y -q libusb-1.0-0; }; } \
+    > .setup-apt.log 2>&1 || { echo "failed (see .setup-apt.log)"; exit 1; }
+  rm -f .setup-apt.log
+  ok "installed (apt)"
 fi
-if [ ! -x .venv/bin/python ]; then
-  "$PY" -m venv .venv
-fi
-.venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -e ".[test,bench]"
-.venv/bin/zenloc --help > /dev/null
-echo "zenloc is set up in $(pwd)/.venv (run .venv/bin/zenloc --help)"
+step "virtual environment .venv"
+if [ -x .venv/bin/python ]; then ok "present"; else "$PY" -m venv .venv && ok "created ($("$PY" --version))"; fi
+step "pip"
+.venv/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip > .setup-pip.log 2>&1 \
+  || { echo "failed (see .setup-pip.log)"; exit 1; }
+ok "$(.venv/bin/python -m pip --version | cut -d' ' -f2)"
+step "zenloc[service,test] (editable)"
+# the build backend's notices (editable mode) go to the log, errors still stop the setup
+PYTHONWARNINGS=ignore .venv/bin/python -m pip install --quiet --disable-pip-version-check -e ".[service,test]" \
+  >> .setup-pip.log 2>&1 || { echo "failed (see .setup-pip.log)"; exit 1; }
+rm -f .setup-pip.log
+ok "$(.venv/bin/python - <<'PY'
+from importlib.metadata import version
+print(", ".join(f"{p} {version(p)}" for p in ("zenloc", "gtsam", "eclipse-zenoh", "open3d-cpu", "numpy")))
+PY
+)"
+step "the zenloc command"
+.venv/bin/zenloc --help > /dev/null && ok ".venv/bin/zenloc"
+cat <<'TXT'
+next:
+  .venv/bin/zenloc run datasets/intel.clf.bz2 --relations datasets/intel.relations   # the demo
+  .venv/bin/pytest -q                                                                # the tests
+  .venv/bin/zenloc --help                                                            # every command
+TXT

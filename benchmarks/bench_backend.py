@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from proto.se2 import between, compose, inverse  # noqa: E402
 from report import print_table  # noqa: E402
-from formats.carmen import feed, read_carmen  # noqa: E402
+from evaluation.offline import feed  # noqa: E402
+from formats.carmen import read_carmen
 from evaluation.relations import load_relations, relation_error  # noqa: E402
 from pipelines.mapping2d import PipelineConfig, LaserMapping  # noqa: E402
 

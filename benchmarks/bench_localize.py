@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 from frontends.scan2d import ranges_to_points  # noqa: E402
 from proto.se2 import between, compose, tangent_error  # noqa: E402
-from formats.carmen import OdomRecord, feed, read_carmen  # noqa: E402
+from formats.carmen import OdomRecord, read_carmen  # noqa: E402
+from evaluation.offline import feed
 from pipelines.localization2d import LocalizationConfig, LaserLocalization  # noqa: E402
 from evaluation.relations import load_relations, relation_error  # noqa: E402
 from pipelines.mapping2d import LaserMapping  # noqa: E402

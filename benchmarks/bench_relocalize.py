@@ -37,7 +37,8 @@ def build_map(log_name: str, seconds: float | None = None, rebuild: bool = False
     if path.exists() and not rebuild:
         z = np.load(path)
         return _unpack(z)
-    from formats.carmen import feed, read_carmen
+    from evaluation.offline import feed
+    from formats.carmen import read_carmen
     from pipelines.mapping2d import LaserMapping
     log = read_carmen(DATA / f"{log_name}.clf.bz2", max_seconds=seconds)
     pipe = LaserMapping("reloc")

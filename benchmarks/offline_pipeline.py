@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from formats.carmen import feed, read_carmen  # noqa: E402
+from evaluation.offline import feed  # noqa: E402
+from formats.carmen import read_carmen
 from evaluation.relations import load_relations, relation_error  # noqa: E402
 from pipelines.mapping2d import LaserMapping  # noqa: E402
 

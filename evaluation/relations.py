@@ -19,7 +19,7 @@ from formats.trajectories import read_tum, write_tum  # noqa: F401  (their old h
 from proto.errors import DataError
 
 
-class MissingPoseError(KeyError):
+class MissingPoseError(DataError, KeyError):
     """A relation refers to a timestamp the trajectory has no pose for."""
 
 

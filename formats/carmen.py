@@ -54,6 +54,8 @@ from typing import Iterator
 
 import numpy as np
 
+from proto.errors import DataError
+
 log = logging.getLogger("zenloc.carmen")
 
 # Limits of the wire model (proto/models.py), repeated here so the reader needs no proto import.
@@ -100,8 +102,8 @@ def _sick_modes() -> dict[int, float]:
 SICK_MODES = _sick_modes()  # 100, 101, 180, 181, 200, 201, 360, 361, 400, 401, 720, 721
 
 
-class LogFormatError(ValueError):
-    """A line of the log cannot be read."""
+class LogFormatError(DataError, ValueError):
+    """A line of the log cannot be read (a DataError of the one hierarchy; also a ValueError)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -711,20 +713,3 @@ def read_carmen(path: str | Path, max_seconds: float | None = None, *, fov_deg: 
 
 def iter_scans(log: CarmenLog) -> Iterator[ScanRecord]:
     return (r for r in log.records if isinstance(r, ScanRecord))
-
-
-def feed(pipe, records, until: float | None = None) -> Iterator[tuple[ScanRecord, np.ndarray, object]]:
-    """Drive a pipeline (LaserMapping, LaserLocalization) with log records, transport-free:
-    odometry as it comes, each scan as points; yields (record, points, outcome) per scan.
-    ``until``: stop at the first record after this stamp."""
-    from frontends.scan2d import ranges_to_points  # noqa: PLC0415 (the reader itself needs no frontend)
-
-    max_range = pipe.config.laser.max_range
-    for r in records:
-        if until is not None and r.stamp > until:
-            return
-        if isinstance(r, OdomRecord):
-            pipe.add_odometry(r.stamp, (r.x, r.y, r.theta))
-            continue
-        pts = ranges_to_points(r.ranges, r.angle_min, r.angle_increment, 0.0, r.range_max, r.mount, max_range)
-        yield r, pts, pipe.add_scan(r.stamp, pts, r.odom)

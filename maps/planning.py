@@ -25,6 +25,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra as _csgraph_dijkstra
 
 from maps.traversability import GridConfig, TraversabilityGrid, discs, shadows
+from proto.errors import BadInput
 
 SQRT2 = math.sqrt(2.0)
 _RING8 = np.ones((3, 3), bool)
@@ -268,8 +269,8 @@ def dijkstra(passable, start, goal) -> Path | None:
 Reason = Literal["goal_outside", "start_outside", "start_not_safe", "goal_not_reachable"]
 
 
-class PlanError(ValueError):
-    """A route that cannot be planned; ``reason`` says why."""
+class PlanError(BadInput, ValueError):
+    """A route that cannot be planned; ``reason`` says why (a BadInput of the one hierarchy)."""
 
     def __init__(self, reason: Reason, message: str):
         super().__init__(f"{reason}: {message}")

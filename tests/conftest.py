@@ -1,3 +1,13 @@
+"""Shared fixtures, and the rules that keep the suite honest.
+
+* The shared real recordings (``../shared/data``) are read through ``data_dir``; every test
+  that needs them (directly or through another fixture) carries ``@pytest.mark.realdata``,
+  checked at collection.
+* Under ``CI=true`` (``.ci/run``) a missing ``../shared/data`` is an error, not a skip: the
+  suite cannot go green by skipping its real-data tests.
+"""
+
+import os
 from pathlib import Path
 
 import pytest
@@ -5,9 +15,22 @@ import pytest
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def pytest_collection_modifyitems(config, items):
+    unmarked = [item.nodeid for item in items
+                if "data_dir" in getattr(item, "fixturenames", ()) and item.get_closest_marker("realdata") is None]
+    if unmarked:
+        raise pytest.UsageError("tests that read the shared data need @pytest.mark.realdata: " + ", ".join(unmarked))
+
+
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     if not DATA.is_dir():
+        if _in_ci():
+            pytest.fail(f"shared data not found at {DATA} (CI=true: the real-data tests must run)", pytrace=False)
         pytest.skip(f"shared data not found at {DATA}")
     return DATA
 

@@ -14,7 +14,8 @@ def intel_segment(data_dir: Path, seconds: float = SECONDS):
     """(pipeline, snapshot StoredMap, zlmap bytes) after feeding the log's first ``seconds``."""
     import tempfile
 
-    from formats.carmen import feed, read_carmen
+    from evaluation.offline import feed
+    from formats.carmen import read_carmen
     from pipelines.mapping2d import LaserMapping
     from service.store import SQLiteStore
 

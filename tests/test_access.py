@@ -116,6 +116,7 @@ def test_unreadable_password_and_certificate_files(tmp_path):
         make_config(ZenohSettings(connect=["tls/h:1"], tls=TlsSettings(root_ca=tmp_path / "ca.pem")))
 
 
+@pytest.mark.realdata
 def test_cli_refuses_bad_accounts_and_mismatched_robot(tmp_path, data_dir):
     runner = CliRunner()
     r = runner.invoke(app, ["router", "--users", str(_users(tmp_path, "zenloc:s\nr*:p\n"))])

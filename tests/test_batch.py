@@ -34,6 +34,7 @@ def test_every_initialization_reaches_the_same_optimum(w100, init):
     assert ate_rmse(ref.translations, r.translations) < 1e-4
 
 
+@pytest.mark.realdata
 def test_3d_grid_reaches_the_same_optimum_from_chordal_and_file(data_dir):
     g = read_g2o(data_dir / "posegraphs" / "smallGrid3D.g2o")
     a = solve(g, BatchConfig(weights="sesync"))

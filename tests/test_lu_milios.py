@@ -7,7 +7,7 @@ import pytest
 from frontends.loop_closure import NeighbourConfig, NeighbourMatcher
 from frontends.scan2d import make_scan_points, ranges_to_points
 from proto.se2 import between
-from formats.carmen import feed
+from evaluation.offline import feed
 from evaluation.relations import load_relations, relation_error
 from pipelines.mapping2d import PipelineConfig, LaserMapping
 from tests.sim2d import box_room, cast

@@ -238,8 +238,8 @@ def test_ransac_finds_the_same_big_planes(room):
 
 def test_flat_scene_sweep():
     # a static sweep of the simulator's flat (base_link: origin on the floor, sensor at the mount)
-    sim3d = pytest.importorskip("tests.sim3d")
-    spin = pytest.importorskip("frontends.spin_geometry")
+    import frontends.spin_geometry as spin
+    import tests.sim3d as sim3d
     scene = sim3d.flat(0)
     pose = (1.2, 1.2, 0.3)
     msg = sim3d.simulate_sweep(scene, pose, seed=1)
@@ -282,8 +282,8 @@ def test_viewpoint_orients_normals_when_the_frame_origin_is_on_the_floor(room):
 
 
 def test_grow_nonplanar_covers_more_of_a_sweep_and_stays_pure():
-    sim3d = pytest.importorskip("tests.sim3d")
-    spin = pytest.importorskip("frontends.spin_geometry")
+    import frontends.spin_geometry as spin
+    import tests.sim3d as sim3d
     scene = sim3d.flat(0)
     pose = (4.6, 2.5, np.pi)
     msg = sim3d.simulate_sweep(scene, pose, seed=2)

@@ -146,7 +146,7 @@ def test_parsed_key_is_frozen():
 
 def test_keys_agree_with_zenoh():
     # zenoh is not a proto dependency; only used here to check the key space semantics
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
     K = zenoh.KeyExpr
     pairs = [
         (keys.ODOM_ALL, keys.odom("r1")),

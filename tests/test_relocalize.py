@@ -147,7 +147,7 @@ def test_config_is_strict():
 @pytest.mark.realdata
 def test_intel_head_relocalizes_in_its_own_map(intel_head):
     """The offline pipeline's map of Intel's first 200 s; scans that were not keyframes, no prior."""
-    from formats.carmen import feed
+    from evaluation.offline import feed
     from pipelines.mapping2d import LaserMapping
 
     pipe = LaserMapping("intel")

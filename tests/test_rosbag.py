@@ -125,6 +125,7 @@ def test_zenloc_run_of_a_ros1_bag_gives_the_carmen_trajectory(intel120, tmp_path
     assert np.degrees(heading_error(pa[:, 2], pb[:, 2]).max()) <= 0.01
 
 
+@pytest.mark.realdata
 def test_mcap_storage_reads_the_same(intel120, tmp_path):
     log = head(intel120, 5)
     db3 = read_bag(write_ros2_bag(tmp_path / "a", log)).messages

@@ -198,7 +198,7 @@ def test_calibrated_round_trip_through_distortion():
 
 
 def test_calibrated_undistort_matches_opencv():
-    cv2 = pytest.importorskip("cv2")
+    import cv2
     sc = CalibratedScanner(K, DIST, [1, 0, 0, -0.1])
     uv = np.random.default_rng(3).uniform([0, 0], [640, 480], (200, 2))
     ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, DIST, criteria=(cv2.TERM_CRITERIA_COUNT, 20, 0)).reshape(-1, 2)
@@ -263,7 +263,7 @@ def test_falloff_monotone_and_matches_one_pixel_of_triangulation():
 
 
 def test_falloff_png(tmp_path):
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401
     out = tmp_path / "falloff.png"
     falloff_png(out, CFG)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -4,8 +4,6 @@ bare turntable surface is a plane (see benchmarks/bench_triangulation_real.py fo
 import numpy as np
 import pytest
 
-pytest.importorskip("cv2")
-
 from benchmarks.bench_triangulation_real import STEP_DEG, reconstruct, setup, surface_plane  # noqa: E402
 
 pytestmark = pytest.mark.realdata
@@ -15,7 +13,7 @@ pytestmark = pytest.mark.realdata
 def scan(data_dir):
     tri = data_dir / "triangulation"
     if not (tri / "scan_subset").is_dir():
-        pytest.skip("no triangulation data")
+        pytest.fail(f"no triangulation data in {tri}", pytrace=False)
     steps = tuple(range(1, 320, 32))                      # 10 of the 80 steps, 36 deg apart
     scanner, table, info = setup(steps, tri)
     cloud, _, _ = reconstruct(steps, scanner, table, data=tri)
