@@ -132,18 +132,23 @@ def _check_fresh(session: zenoh.Session, robot: str, timeout: float) -> None:
 
 
 def _resume_point(session: zenoh.Session, robot: str, timeout: float) -> Optional[float]:
-    """The stamp of the robot's last stored scan (None: a new robot), once it is restored."""
+    """The stamp of the robot's last stored scan (None: a new robot), once it is restored and
+    done with what it had queued: after an ack timeout the service may only have been slow,
+    and a scan still in its queue must not be sent twice."""
     deadline = time.monotonic() + timeout
+    last = None
     while True:
         try:
             status = query_one(session, keys.robot_status(robot), RobotStatus, timeout)
         except UnknownRobot:
             return None
-        if not status.restoring:
+        now = (status.last_scan_stamp, status.scans_processed, status.scans_rejected)
+        if not status.restoring and status.queue_depth == 0 and now == last:
             return status.last_scan_stamp
+        last = now if not status.restoring and status.queue_depth == 0 else None
         if time.monotonic() > deadline:
-            raise ServiceUnavailable(f"robot {robot!r} is still restoring its stored map after {timeout:g} s")
-        time.sleep(0.1)
+            raise ServiceUnavailable(f"robot {robot!r} is still restoring or busy after {timeout:g} s")
+        time.sleep(0.2)
 
 
 @dataclass

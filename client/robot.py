@@ -11,7 +11,8 @@
         robot.acks, robot.errors                      # ScanAck / ErrorReply received so far
 
 Needs only proto/ and zenoh. Every service error comes back as its class of the one
-hierarchy (proto/errors.py): ``robot.pose()`` before any odometry raises NotReady, a
+hierarchy (proto/errors.py): ``robot.pose()`` of a robot the service has not heard from raises UnknownRobot (before
+its first odometry NotReady), a
 refused scan's ErrorReply is in ``robot.errors`` with the scan's seq. Scans are
 acknowledged once processed (and, with a durable service, stored): ``max_in_flight``
 bounds how many may wait for their ack (``send_scan`` blocks beyond it), so a robot
@@ -103,6 +104,8 @@ class AckTracker:
         self.robot = robot
         self.cond = threading.Condition()
         self.pending: dict[int, float] = {}  # seq -> monotonic send time, in send order
+        self.position: dict[int, int] = {}   # seq -> how many messages were sent up to it
+        self.processed = 0                   # messages known processed: up to the last acked scan
         self.acks: list[ScanAck] = []  # our acks, arrival (= processing) order
         self.errors: list[ErrorReply] = []
         self.errors_dropped = 0
@@ -126,6 +129,7 @@ class AckTracker:
             if self.pending.pop(ack.seq, None) is None:
                 self.stray_acks += 1  # not ours (another sender on this robot?) or a duplicate
                 return
+            self.processed = max(self.processed, self.position.pop(ack.seq, 0))  # the service works in order
             self.acks.append(ack)
             self.cond.notify_all()
 
@@ -139,13 +143,28 @@ class AckTracker:
             else:
                 self.errors_dropped += 1
 
-    def sent(self, seq: int) -> None:
+    def sent(self, seq: int, position: int = 0) -> None:
         with self.cond:
             self.pending[seq] = time.monotonic()
+            self.position[seq] = position
 
     def unsent(self, seq: int) -> None:
         with self.cond:
             self.pending.pop(seq, None)
+            self.position.pop(seq, None)
+
+    def wait_backlog(self, sent: int, max_backlog: int, timeout: float) -> None:
+        """Until fewer than ``max_backlog`` of the ``sent`` messages may still wait in the service
+        (those after the last acked scan), while scans are pending; without a pending scan
+        there is nothing to tell, and nothing to wait for."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while self.pending and sent - self.processed >= max_backlog:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise ServiceUnavailable(f"robot {self.robot!r}: {sent - self.processed} messages not "
+                                             f"processed within {timeout:g} s; is the service still running?")
+                self.cond.wait(min(remaining, 0.1))
 
     @property
     def acked(self) -> int:
@@ -175,17 +194,21 @@ class RobotClient:
     """One robot's publishers and subscriptions on an open zenoh session (see the module docstring).
 
     ``sensor``: the scan key's sensor name (``zenloc/<robot>/scan/<sensor>``). ``max_in_flight``:
-    scans that may wait for their ack before ``send_scan`` blocks; ``timeout``: how long an
-    ack may take before the service is taken for gone (ServiceUnavailable)."""
+    scans that may wait for their ack before ``send_scan`` blocks; ``max_backlog``: messages
+    (odometry included) that may wait in the service behind the last acked scan before
+    ``send_odometry`` blocks, so a dense odometry stream is paced by the scans' acks too;
+    ``timeout``: how long an ack may take before the service is taken for gone
+    (ServiceUnavailable)."""
 
     def __init__(self, session: zenoh.Session, robot: str, sensor: str = "laser", *, max_in_flight: int = 8,
-                 timeout: float = 30.0):
+                 max_backlog: int = 48, timeout: float = 30.0):
         self.session = session
         self.robot = validate_name(robot, "robot")
         self.sensor = validate_name(sensor, "sensor")
         if max_in_flight < 1:
             raise ValueError("max_in_flight must be >= 1")
         self.max_in_flight = max_in_flight
+        self.max_backlog = max(max_backlog, max_in_flight + 1)
         self.timeout = timeout
         self.tracker = AckTracker(robot)
         block = zenoh.CongestionControl.BLOCK  # never let zenoh drop our input under load
@@ -202,6 +225,7 @@ class RobotClient:
             raise
         self.odom_sent = 0
         self.scans_sent = 0
+        self.sent = 0      # messages of both kinds
 
     @classmethod
     @contextlib.contextmanager
@@ -225,8 +249,10 @@ class RobotClient:
         wait_for_service(self.session, timeout, (self.odom_pub, self.scan_pub))
 
     def send_odometry(self, msg: Odometry2D) -> None:
+        self.tracker.wait_backlog(self.sent, self.max_backlog, self.timeout)
         self.odom_pub.put(wire.encode(msg))
         self.odom_sent += 1
+        self.sent += 1
 
     def send_scan(self, msg, tick: Optional[Callable[[], None]] = None) -> int:
         """Publish one scan (LaserScan2D, SpinningSweep, TurntableFrame) once fewer than
@@ -235,13 +261,14 @@ class RobotClient:
             raise TypeError(f"send_scan takes {', '.join(t.__name__ for t in SCAN_TYPES)}, not {type(msg).__name__}")
         self.tracker.wait(self.max_in_flight - 1, self.timeout, tick)
         data = wire.encode(msg)
-        self.tracker.sent(msg.seq)
+        self.tracker.sent(msg.seq, self.sent + 1)
         try:
             self.scan_pub.put(data)
         except zenoh.ZError as exc:
             self.tracker.unsent(msg.seq)
             raise ServiceUnavailable(f"cannot publish scan {msg.seq}: {exc}") from None
         self.scans_sent += 1
+        self.sent += 1
         return msg.seq
 
     def wait_acked(self, timeout: Optional[float] = None, tick: Optional[Callable[[], None]] = None) -> None:

@@ -9,7 +9,7 @@ multicast scouting, TLS, user/password login, access control); anything else can
 from a native zenoh JSON5 file (``config_file``) that the modelled fields are then
 applied on top of.
 
-Securing a LAN deployment (see service/access.py for the rules)::
+Securing a LAN deployment (see client/access.py for the rules)::
 
     router:  ZenohSettings(mode="router", listen=["tls/0.0.0.0:7447"], users_file=USERS,
                            tls=TlsSettings(certificate=CERT, private_key=KEY),

@@ -12,8 +12,13 @@ COPY pyproject.toml README.md ./
 COPY proto proto
 COPY frontends frontends
 COPY graph graph
+COPY maps maps
+COPY pipelines pipelines
+COPY formats formats
+COPY evaluation evaluation
+COPY client client
 COPY service service
-RUN pip install --no-cache-dir . && rm -rf /root/.cache
+RUN pip install --no-cache-dir ".[service]" && rm -rf /root/.cache
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin zenloc
 USER zenloc

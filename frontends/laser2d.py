@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from frontends.ccf import CCFConfig, ExtendedCCF
 from frontends.combined import CombinedConfig, CombinedMatcher
 from frontends.cox import CoxConfig, ExtendedCox
+from proto.errors import BadInput
 from proto.factors import RelativePoseFactor
 from frontends.icp2d import ICPConfig, PointToLineICP
 from frontends.idc import ExtendedIDC, IDCConfig
@@ -144,7 +145,7 @@ class Laser2DFrontend:
         odom_pose = np.asarray(odom_pose, float)
         if self.anchor is None:
             if len(points) < cfg.min_points:
-                raise ValueError(f"first scan has {len(points)} valid points, need {cfg.min_points}")
+                raise BadInput(f"first scan has {len(points)} valid points, need {cfg.min_points}")
             self._last_local, self._last_odom = odom_pose.copy(), odom_pose
             kf = self._add_keyframe(stamp, odom_pose, points)
             return FrontendResult(stamp, kf.key, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]),
@@ -197,6 +198,16 @@ class Laser2DFrontend:
             return FrontendResult(stamp, kf.key, np.zeros(3), np.diag([1e-6, 1e-6, 1e-8]),
                                   local, match, kf, factor)
         return FrontendResult(stamp, anchor.key, relative, cov, local, match, None, None)
+
+    def checkpoint(self) -> tuple:
+        """The frontend's state now (keyframes are never changed once made: a shallow copy)."""
+        return (tuple(self.keyframes), self._reference, self._next_key, self._last_local, self._last_odom,
+                self.matched, self.fallbacks)
+
+    def rollback(self, state: tuple) -> None:
+        """Back to a ``checkpoint``: a scan that could not be taken leaves no trace."""
+        kfs, self._reference, self._next_key, self._last_local, self._last_odom, self.matched, self.fallbacks = state
+        self.keyframes = deque(kfs, maxlen=self.config.local_map_keyframes)
 
     def restore(self, keyframes: list[tuple[int, float, np.ndarray, np.ndarray]], next_key: int,
                 last_local, last_odom) -> None:

@@ -40,6 +40,15 @@ class PoseFuser:
         self.softened = 0
         self._since = (0.0, 0.0)   # distance and rotation odometry moved since the last correction
 
+    def state(self) -> tuple:
+        """Everything a correction or prediction changes, to put back with ``set_state``."""
+        e = self.ekf
+        return (e.x.copy(), e.P.copy(), self.initialized, self.stamp, self.odom, self.softened, self._since)
+
+    def set_state(self, state: tuple) -> None:
+        x, P, self.initialized, self.stamp, self.odom, self.softened, self._since = state
+        self.ekf.x, self.ekf.P = x.copy(), P.copy()
+
     @property
     def pose(self) -> np.ndarray:
         return self.ekf.x.copy()

@@ -105,6 +105,31 @@ class LoopCloser:
         steps = np.hypot(*np.diff(poses[:, :2], axis=0).T) if len(poses) > 1 else np.zeros(0)
         self.path = list(np.concatenate([[0.0], np.cumsum(steps)]))
 
+    # -- transactions ----------------------------------------------------------------------------
+    def checkpoint(self) -> tuple:
+        """The closer's state now (its lists only grow, but the queue and pending loops change)."""
+        b = self.book
+        lists = {f: len(getattr(b, f)) for f in ("marginals", "neighbour_ms", "loop_ms", "backend_ms",
+                                                  "backend_cpu_ms")}
+        counters = {f: getattr(b, f) for f in ("verified", "gated", "gated_out", "global_searches",
+                                               "global_accepted", "last_loop_path", "last_global_row",
+                                               "neighbour_factors", "removed")}
+        return (lists, counters, list(b.queued), list(self.consistency.pending), self.consistency.expired,
+                len(self.path), self.accepted, self.rejected, None if self.log is None else len(self.log))
+
+    def rollback(self, state: tuple) -> None:
+        lists, counters, queued, pending, expired, n_path, self.accepted, self.rejected, n_log = state
+        b = self.book
+        for f, n in lists.items():
+            del getattr(b, f)[n:]
+        for f, v in counters.items():
+            setattr(b, f, v)
+        b.queued = queued
+        self.consistency.pending, self.consistency.expired = pending, expired
+        del self.path[n_path:]
+        if n_log is not None:
+            del self.log[n_log:]
+
     # -- the search ----------------------------------------------------------------------------
     def plan(self, row: int, poses: np.ndarray, cov: np.ndarray, graph: PoseGraph2D,
              keys: list[int]) -> list[tuple[int, Window]]:

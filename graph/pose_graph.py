@@ -7,6 +7,7 @@ keyframes without adding a graph node per scan.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import gtsam
@@ -15,6 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from proto.factors import RelativePoseFactor
 from proto.se2 import adjoint, between, compose, inverse
+
+log = logging.getLogger("zenloc.graph")
 
 
 class GraphConfig(BaseModel):
@@ -82,9 +85,18 @@ class ScanTable:
 class PoseGraph2D:
     def __init__(self, config: GraphConfig | None = None):
         self.config = config or GraphConfig()
+        #: iSAM2's factorization: Cholesky (fast) until a long chain without loops makes the
+        #: information matrix too poorly conditioned for it (gtsam's IndeterminateSystem on
+        #: the Freiburg clinic log after 2,471 keyframes: marginal sigmas 0.1 rad, 14 m, 77 m
+        #: against 2 mm links); then QR, which works on the square root and holds.
+        self.factorization = "CHOLESKY"
+        self._empty()
+
+    def _empty(self) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.factorization)
         self.isam = gtsam.ISAM2(params)
         self.keys: list[int] = []
         self.stamps: dict[int, float] = {}
@@ -104,6 +116,20 @@ class PoseGraph2D:
 
     def add_keyframe(self, key: int, stamp: float, initial, factors: list[RelativePoseFactor] = ()) -> None:
         """Insert a keyframe with an initial guess and the factors that reach it."""
+        mark = self.checkpoint()
+        try:
+            self._add_keyframe(key, stamp, initial, factors)
+        except RuntimeError as exc:
+            if self.factorization == "QR" or "ndetermina" not in str(exc):
+                raise
+            # Too poorly conditioned for Cholesky: the same graph, factorized by QR, and again.
+            log.warning("pose graph: %s near key %d with Cholesky; rebuilding %d keyframes with QR",
+                        type(exc).__name__, key, mark[0])
+            self.factorization = "QR"
+            self.rollback(mark, force=True)
+            self._add_keyframe(key, stamp, initial, factors)
+
+    def _add_keyframe(self, key: int, stamp: float, initial, factors) -> None:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         values.insert(key, gtsam.Pose2(*initial))
@@ -274,6 +300,30 @@ class PoseGraph2D:
         rows = np.fromiter((self._row[a] for a in self.scans.anchors), dtype=np.int64, count=len(self.scans))
         return np.asarray(self.scans.stamps), compose(poses[rows], np.asarray(self.scans.relative))
 
+    # -- transactions: a failed update leaves the graph as it was --------------------------------
+    def checkpoint(self) -> tuple:
+        """A mark to roll back to (cheap: the graph's lists only grow between two marks)."""
+        return (len(self.keys), len(self.scans), len(self.factors), len(self.removed))
+
+    def rollback(self, mark: tuple, force: bool = False) -> bool:
+        """Back to ``mark``: what was added since is forgotten, and iSAM2 is rebuilt from the
+        factors it had then (one batch solve from their estimates: iSAM2 cannot take back a
+        failed update). False if nothing had changed (``force``: rebuild anyway)."""
+        n_keys, n_scans, n_factors, n_removed = mark
+        if self.checkpoint() == mark and not force:
+            return False
+        keys = self.keys[:n_keys]
+        stamps = [self.stamps[k] for k in keys]
+        poses = np.array(self._poses[:n_keys], float).reshape(-1, 3)
+        factors = self.factors[:n_factors]
+        gone = {id(f) for f in self.removed[:n_removed]}
+        removed = {i for i, f in enumerate(factors) if id(f) in gone}
+        scans = ScanTable(self.scans.stamps[:n_scans], self.scans.anchors[:n_scans], self.scans.relative[:n_scans])
+        self._empty()
+        self.restore(keys, stamps, poses, factors, removed)
+        self.scans = scans
+        return True
+
     # -- restoring a stored graph, and the covariances queries report ----------------------------
     def restore(self, keys, stamps, initial: np.ndarray, factors: list[RelativePoseFactor],
                 removed: set[int] = frozenset()) -> None:
@@ -303,6 +353,8 @@ class PoseGraph2D:
         params = gtsam.LevenbergMarquardtParams()
         params.setRelativeErrorTol(1e-10)
         params.setMaxIterations(100)
+        if self.factorization == "QR":
+            params.setLinearSolverType("MULTIFRONTAL_QR")
         optimum = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         self._track(self.isam.update(graph, optimum), 1, kept)  # 1: the prior comes first
         self.keys = [int(k) for k in keys]

@@ -11,6 +11,7 @@ through ``snapshot`` / ``restore`` / ``changes`` (what each scan added, for the 
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, replace
 
@@ -28,12 +29,14 @@ from maps.occupancy import OccupancyGrid
 from pipelines.contract import Capability, Counters, Outcome
 from pipelines.fusion import OdometryFusion
 from pipelines.records import KeyframeRow, ScanBatch, ScanRow, StoredMap, map_occupancy
-from proto.errors import NotReady
+from proto.errors import GraphFailed, NotReady, ZenlocError
 from proto.factors import RelativePoseFactor
 from proto.models import LaserScan2D
 from proto.se2 import adjoint, between, compose, inverse
 
 __all__ = ["PipelineConfig", "LaserMapping"]
+
+log = logging.getLogger("zenloc.pipeline")
 
 
 class PipelineConfig(BaseModel):
@@ -97,6 +100,7 @@ class LaserMapping(OdometryFusion):
         self._anchor_cov = np.zeros((3, 3))
         self.scans_processed = 0
         self._written = _Written()
+        self.failed_scans = 0          # scans refused because a step failed (rolled back)
         self._report_key: tuple | None = None
         self._report: dict = {}
 
@@ -118,6 +122,38 @@ class LaserMapping(OdometryFusion):
         return replace(self.add_scan(msg.stamp, points, odom), fused=self.fused_pose())
 
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:
+        """One scan, as one transaction: if any step fails (a graph update iSAM2 cannot solve),
+        the pipeline is put back as it was before the scan, the scan is refused (GraphFailed)
+        and the robot goes on with the next one."""
+        mark = self._checkpoint()
+        try:
+            return self._add_scan(stamp, points, odom_pose)
+        except BaseException as exc:
+            rebuilt = self._rollback(mark)
+            if isinstance(exc, ZenlocError) or not isinstance(exc, Exception):
+                raise
+            self.failed_scans += 1
+            log.error("robot %s: scan %.6f could not be added (%s: %s); the robot is as it was before it%s",
+                      self.name, stamp, type(exc).__name__, exc, " (graph rebuilt)" if rebuilt else "")
+            raise GraphFailed(f"scan {stamp:.6f} could not be added to the map ({type(exc).__name__}: {exc}); "
+                              "the robot is as it was before this scan") from exc
+
+    def _checkpoint(self) -> tuple:
+        return (self.frontend.checkpoint(), self.graph.checkpoint(), self.loops.checkpoint(),
+                len(self.keyframes), self.neighbours.tried, self.neighbours.accepted, self._anchor_cov,
+                self._global_cov, self._last_scan_stamp, self.scans_processed, self.fuser.state())
+
+    def _rollback(self, mark: tuple) -> bool:
+        """Back to ``mark``; True if the graph had to be rebuilt."""
+        fe, graph, loops, n_kf, self.neighbours.tried, self.neighbours.accepted, self._anchor_cov, \
+            self._global_cov, self._last_scan_stamp, self.scans_processed, fuser = mark
+        self.fuser.set_state(fuser)
+        self.frontend.rollback(fe)
+        self.loops.rollback(loops)
+        del self.keyframes[n_kf:]
+        return self.graph.rollback(graph)
+
+    def _add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:
         t0 = time.perf_counter()
         odom_pose = self._scan_odometry(stamp, odom_pose)
         result = self.frontend.process(points, odom_pose, stamp)

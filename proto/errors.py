@@ -2,6 +2,7 @@
 
     ZenlocError                    internal       1   a bug, or a pipeline that died
     ├── InternalError              internal       1
+    │   └── GraphFailed            graph_failed   1   a scan the graph could not take, rolled back
     ├── BadInput                   validation     2   a message or request that cannot be taken
     │   ├── ProtoError             proto          2   it breaks the wire contract (also a ValueError)
     │   │   ├── DecodeError        decode             not a well-formed zenloc frame
@@ -28,6 +29,7 @@ from __future__ import annotations
 __all__ = [
     "ZenlocError",
     "InternalError",
+    "GraphFailed",
     "BadInput",
     "ProtoError",
     "DecodeError",
@@ -60,6 +62,13 @@ class InternalError(ZenlocError):
     """Something that is not the sender's fault: a bug, a pipeline process that died."""
 
     code = "internal"
+
+
+class GraphFailed(InternalError):
+    """A step of a scan failed (a graph update the solver could not take): the robot was put
+    back as it was before the scan, which is refused; the next scan goes on."""
+
+    code = "graph_failed"
 
 
 class BadInput(ZenlocError):

@@ -10,18 +10,22 @@ mapped back to the log's written stamps (the ground-truth relations refer to tho
 
 from __future__ import annotations
 
+import logging
 from typing import Callable, Optional
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from client.replay import ReplayResult, replay_messages, result_of, stream
 from formats.carmen import CarmenLog, OdomRecord, ScanRecord
-from proto.errors import DataError
+from proto.errors import DataError, first_problem
 from proto.models import LaserScan2D, Odometry2D, Pose2D, ScanAck
 from proto.names import validate_name
 
 __all__ = ["replay_carmen", "replay_log"]
+
+log = logging.getLogger("zenloc.replay")
 
 
 def _odometry(rec: OdomRecord) -> Odometry2D:
@@ -34,6 +38,22 @@ def _scan(rec: ScanRecord, sensor: str) -> LaserScan2D:
                        mount=Pose2D(x=rec.mount[0], y=rec.mount[1], theta=rec.mount[2]),
                        angle_min=rec.angle_min, angle_increment=rec.angle_increment, range_min=0.0,
                        range_max=rec.range_max, ranges=rec.ranges, **extra)
+
+
+def _messages(records, sensor: str) -> tuple[list, list]:
+    """The records as proto messages, and the records no message can carry (a value the wire
+    refuses), each skipped with a warning rather than ending the replay."""
+    out, unusable = [], []
+    for r in records:
+        try:
+            out.append(_odometry(r) if isinstance(r, OdomRecord) else _scan(r, sensor))
+        except ValidationError as exc:
+            unusable.append(r)
+            if len(unusable) <= 3:
+                log.warning("log line %s skipped: %s", getattr(r, "line", "?"), first_problem(exc))
+    if unusable:
+        log.warning("%d log records skipped: no message can carry them", len(unusable))
+    return out, unusable
 
 
 def _in_log_order(scans: list, stamps) -> Optional[list]:
@@ -70,7 +90,11 @@ def replay_carmen(session: zenoh.Session, robot: str, log_data: CarmenLog, *, re
     by_seq = {r.seq: r for r in scans}
     if len(by_seq) != len(scans):
         raise DataError(f"{log_data.path}: scan seq numbers are not unique")
-    messages = [_odometry(r) if isinstance(r, OdomRecord) else _scan(r, sensor) for r in records]
+    messages, unusable = _messages(records, sensor)
+    if unusable:
+        bad = {id(r) for r in unusable}
+        scans = [r for r in scans if id(r) not in bad]
+        by_seq = {r.seq: r for r in scans}
     out = stream(session, robot, messages, sensor=sensor, realtime=realtime, window=window, timeout=timeout,
                   connect_timeout=connect_timeout, progress=progress, probe_latency=probe_latency,
                   probe_period=probe_period, resume=resume)

@@ -71,6 +71,8 @@ class Robot:
         self.name = name
         self.backend = backend
         self.max_queue = service.max_queue
+        #: from this queue length on, a new odometry message replaces a queued one right before it
+        self.coalesce_from = max(1, self.max_queue // 4)
         session = service.session
         self.pose_pub = session.declare_publisher(keys.pose(name))
         # Acks drive the replay's flow control: block rather than drop under congestion.
@@ -126,7 +128,15 @@ class Robot:
         with self.cond:
             if self.stopping:
                 raise ServiceUnavailable("the service is shutting down")
-            if len(self.queue) >= self.max_queue:
+            if kind == "odom" and len(self.queue) >= self.coalesce_from and self.queue[-1][0] == "odom":
+                # A dense odometry stream (50 Hz, 60 messages per scan) is small and superseded
+                # by its next message: behind, the robot keeps the newest odometry between two
+                # scans instead of refusing any, and the order against scans holds.
+                self.queue[-1] = (kind, payload, key, sensor)
+                self.counts["odom_coalesced"] += 1
+                return
+            limit = self.max_queue if kind == "scan" else 2 * self.max_queue + self.coalesce_from
+            if len(self.queue) >= limit:
                 raise Backpressure(f"robot {self.name!r} is {len(self.queue)} messages behind (queue limit "
                                    f"{self.max_queue}); {kind} refused, slow down or wait for acks")
             self.queue.append((kind, payload, key, sensor))
@@ -214,6 +224,7 @@ class Robot:
             return RobotStatus(
                 name=self.name,
                 odom_received=c["odom_received"], odom_rejected=c["odom_rejected"],
+                odom_coalesced=c["odom_coalesced"],
                 scans_received=c["scans_received"], scans_processed=c["scans_processed"],
                 scans_rejected=c["scans_rejected"], keyframes=p.keyframes,
                 loop_closures_accepted=p.loops_accepted, loop_closures_rejected=p.loops_rejected,

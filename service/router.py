@@ -4,9 +4,9 @@
                        ├─► router: usrpwd login, TLS, access control ◄── service (client)
     robots (clients) ──┘
 
-zenoh's own ``zenohd`` does the same job from a JSON5 file (docker/zenohd.json5); this
+zenoh's own ``zenohd`` does the same job from the file ``zenloc router --print-config`` writes; this
 command builds that configuration from the users file, so the rules always match the
-accounts (service/access.py), and needs nothing beyond the Python package.
+accounts (client/access.py), and needs nothing beyond the Python package.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import tomllib
 import subprocess
 from pathlib import Path
 
@@ -79,7 +80,7 @@ def test_made_secrets_are_consistent(secrets):
 
 
 def test_compose_environment_names_are_the_cli_envvars(compose):
-    cli = (Path(__file__).resolve().parents[1] / "service" / "cli.py").read_text()
+    cli = "".join(p.read_text() for p in (Path(__file__).resolve().parents[1] / "service" / "cli").glob("*.py"))
     dockerfile = (DOCKER / "Dockerfile").read_text()
     for name, svc in compose["services"].items():
         for var in svc.get("environment", {}):
@@ -91,8 +92,13 @@ def test_dockerfile_is_slim_non_root_with_a_status_healthcheck():
     assert re.search(r"^FROM python:3\.11-slim", text, re.M)
     user = re.findall(r"^USER (\S+)", text, re.M)
     assert user and user[-1] not in ("root", "0")
-    for src in re.findall(r"^COPY (\S+) \S+$", text, re.M):
+    copied = re.findall(r"^COPY (\S+) \S+$", text, re.M)
+    for src in copied:
         assert (DOCKER.parent / src).exists(), src
+    # the image holds every package the project installs, with the service's extra
+    packages = tomllib.loads((DOCKER.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert {p.rstrip("*") for p in packages["find"]["include"]} <= set(copied)
+    assert re.search(r'pip install [^\n]*"\.\[service\]"', text)
     health = re.search(r"HEALTHCHECK .*?CMD (.*?)(?:\|\||$)", text.replace("\\\n", " "), re.S).group(1)
     argv = shlex.split(health.replace('"$ZENLOC_HEALTH_CONNECT"', "tcp/127.0.0.1:7447"))
     assert argv[:2] == ["zenloc", "status"]

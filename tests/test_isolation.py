@@ -3,7 +3,7 @@
 What test_service_server.py already covers for a single robot (a raising pipeline gets
 internal errors, backpressure is loud, a thread-worker flood does not delay another
 robot's first pose) is not repeated; here: a raising and a killed pipeline process
-beside a healthy robot, a flood counted message by message (sent = processed + refused)
+beside a healthy robot, a flood counted message by message (sent = processed + refused or superseded)
 while another robot replays, and huge messages decoded on the shared input thread.
 """
 
@@ -159,16 +159,16 @@ def test_a_flood_is_refused_message_by_message_while_another_robot_replays(harne
     errs = slow_errors.snapshot()
     assert all(e.code == "backpressure" for e in errs)
     assert refused_scans == {e.seq for e in errs if e.key.endswith("/scan/laser")}
-    # odometry: sent = processed (its pose, by stamp) + refused (its error reply)
+    # odometry: sent = processed (its pose, by stamp) + superseded by a newer one (counted); none refused
     odom_sent = {odom(i).stamp for i in range(1, n_flood + 1) if i % 3}
     odom_processed = {p.stamp for p in slow_poses.snapshot()} & odom_sent
-    odom_refused = [e for e in errs if e.key.endswith("/odom")]
-    assert len(odom_processed) + len(odom_refused) == len(odom_sent)
-    assert refused_scans and odom_refused  # it was a flood
     st = status_of(h, "slow1")
+    assert not [e for e in errs if e.key.endswith("/odom")] and st.odom_rejected == 0
+    assert len(odom_processed) + st.odom_coalesced == len(odom_sent)
+    assert refused_scans and st.odom_coalesced  # it was a flood
     assert st.scans_received == len(scans_sent) and st.scans_rejected == len(refused_scans)
     assert st.scans_processed == len(scans_sent) - len(refused_scans)
-    assert st.odom_rejected == len(odom_refused) and st.errors_by_code == {"backpressure": len(errs)}
+    assert st.errors_by_code == {"backpressure": len(errs)}
 
     # good: nothing refused, acks kept flowing, pose queries stayed fast
     assert good_errors.snapshot() == []
@@ -177,7 +177,7 @@ def test_a_flood_is_refused_message_by_message_while_another_robot_replays(harne
     assert len(lat) >= 50 and prober.timeouts == 0
     print(f"good during the flood: ack p50 {np.median(ack_ms):.1f} ms, max {max(ack_ms):.1f} ms; pose query "
           f"p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms ({len(lat)} queries); "
-          f"slow1 refused {len(refused_scans)} scans, {len(odom_refused)} odometry")
+          f"slow1 refused {len(refused_scans)} scans, {st.odom_coalesced} odometry superseded")
     # bounds a stall would break by far (one of slow1's messages takes 50 ms, its flood ~5 s
     # of work) and a loaded 2-core machine keeps
     assert np.median(ack_ms) < 250 and max(ack_ms) < 1500

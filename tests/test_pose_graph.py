@@ -114,3 +114,25 @@ def test_a_wrong_loop_is_found_by_the_tls_check_and_taken_out():
     assert g.residuals("loop")[1] == [good] and g.removed == [wrong]
     assert off() < 0.1 * bent
     assert g.remove_factors([wrong]) == 0
+
+
+def test_a_long_chain_without_loops_stays_solvable():
+    """2,000 links of a corridor-like chain, no loop: the information matrix grows too poorly
+    conditioned for iSAM2's Cholesky (it raised IndeterminateSystem near keyframe 1,628 here,
+    2,471 on the Freiburg clinic log); the graph switches to QR and goes on, same estimate."""
+    from proto.se2 import compose
+
+    g = PoseGraph2D()
+    pose = np.zeros(3)
+    g.add_keyframe(0, 0.0, pose, [])
+    cov = np.diag([7e-6, 5e-5, 1.2e-4])   # the clinic log's links
+    truth = [pose]
+    for k in range(1, 2000):
+        delta = np.array([0.2, 0.0, 0.02 * np.sin(k / 50.0)])
+        pose = compose(pose, delta)
+        truth.append(pose)
+        g.add_keyframe(k, float(k), pose, [RelativePoseFactor(k - 1, k, delta, cov, "scan")])
+    assert g.factorization == "QR" and len(g) == 2000
+    np.testing.assert_allclose(g.poses(), np.array(truth), atol=1e-6)
+    sigma = np.sqrt(np.linalg.eigvalsh(g.marginal_covariance(1999)))
+    assert sigma[-1] > 10.0          # honest: 400 m of corridor links without a loop

@@ -195,22 +195,22 @@ def test_pipeline_bug_is_an_internal_error_not_a_crash(harness):
     h.assert_serves("r1")
 
 
-def test_backpressure_refuses_loudly_never_silently(harness):
+def test_dense_odometry_is_thinned_never_refused(harness):
+    """Odometry queued behind a busy pipeline is superseded by the next message (counted), never
+    refused: a dense stream (50 Hz, 60 messages per scan) cannot overflow a robot's queue."""
     h = harness(max_queue=2, pipeline_factory=slow_for_some)
     poses = h.collect(keys.pose("slow1"), PoseEstimate2D)
     errors = h.errors("slow1")
     n = 30
     for i in range(n):
         h.send("slow1", odom(i))
-    # every message is either processed (a pose) or refused (an error reply)
-    assert wait_until(lambda: len(poses.snapshot()) + len(errors.snapshot()) == n, timeout=20)
-    refused = errors.snapshot()
-    assert refused and all(e.code == "backpressure" for e in refused)
-    assert "queue limit 2" in refused[0].message
-    h.idle(20)
+    h.idle(30, slow1=n)
     st = status_of(h, "slow1")
-    assert st.odom_received == n and st.odom_rejected == len(refused)
-    assert st.errors_by_code == {"backpressure": len(refused)}
+    published = poses.wait_count(n - st.odom_coalesced, timeout=20)
+    assert errors.snapshot() == [] and st.odom_rejected == 0 and st.errors_by_code == {}
+    assert st.odom_received == n and st.odom_coalesced > 0
+    assert len(published) + st.odom_coalesced == n                    # every message: a pose, or superseded
+    assert published[-1].stamp == odom(n - 1).stamp                    # the newest is never the one dropped
 
 
 def test_backpressure_on_scans_still_acks_them(harness):

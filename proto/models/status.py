@@ -53,6 +53,8 @@ class RobotStatus(_Model):
     name: RobotName
     odom_received: Count = 0
     odom_rejected: Count = 0
+    odom_coalesced: Count = Field(0, description="odometry messages superseded unprocessed by a newer one while "
+                                  "the robot was behind (a dense stream is thinned, never refused)")
     scans_received: Count = 0
     scans_processed: Count = 0
     scans_rejected: Count = 0

@@ -148,7 +148,7 @@ def _read_relations(path: Path) -> np.ndarray:
 
 
 def _read_trajectory(path: Path, fmt: Optional[str] = None, what: str = "trajectory") -> tuple[np.ndarray, np.ndarray]:
-    """(stamps, poses) of a TUM or KITTI file (service/trajectory_io.py; KITTI rows are numbered)."""
+    """(stamps, poses) of a TUM or KITTI file (formats/trajectories.py; KITTI rows are numbered)."""
     from formats.trajectories import format_of, read_trajectory  # noqa: PLC0415
 
     _need_file(path, what)
