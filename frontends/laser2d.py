@@ -45,6 +45,11 @@ class Laser2DConfig(BaseModel):
     novel_inlier_ratio: float = Field(0.6, ge=0, le=1, description="below: the scan is a keyframe sooner")
     normal_neighbours: int = Field(7, ge=3)
     normal_radius: float = Field(0.5, gt=0)
+    # When the match from odometry's guess fails: try standing still, constant velocity and
+    # odometry's translation reversed (wheel encoders that read reversing as forward driving),
+    # and take a match only if it explains at least retry_inlier_ratio of the scan.
+    retry_guesses: bool = True
+    retry_inlier_ratio: float = Field(0.6, ge=0, le=1)
     # Odometry noise for scans the matcher could not place (per metre / per radian).
     odometry_fallback_sigma: tuple[float, float] = (0.2, 0.2)
     # Odometry between consecutive scans as the matcher's prior (per metre / per
@@ -132,8 +137,10 @@ class Laser2DFrontend:
         self._next_key = 0
         self._last_local: np.ndarray | None = None
         self._last_odom: np.ndarray | None = None
+        self._last_step: np.ndarray | None = None   # the last scan's motion, local frame
         self.matched = 0
         self.fallbacks = 0
+        self.recovered = 0    # matches found from another guess than odometry's
 
     @property
     def anchor(self) -> Keyframe | None:
@@ -167,8 +174,8 @@ class Laser2DFrontend:
             match = self.matcher.match(self._reference, used, guess_rel, prior_covariance=prior)
             # Degenerate matches are used (fused with odometry below); failed ones are not.
             if not match.usable(cfg.min_inlier_ratio, degenerate_ok=True):
-                match = None
-            else:
+                match = self._other_guesses(used, anchor, motion) if cfg.retry_guesses else None
+            if match is not None:
                 match = replace(match, pose=compose(anchor.local_pose, match.pose))
         if match is not None:
             local, cov = match.pose, match.covariance
@@ -180,6 +187,7 @@ class Laser2DFrontend:
             rel_prev = between(anchor.local_pose, guess)
             cov = odometry_covariance(rel_prev, *cfg.odometry_fallback_sigma)
             self.fallbacks += 1
+        self._last_step = between(self._last_local, local)
         self._last_local, self._last_odom = local, odom_pose
         relative = between(anchor.local_pose, local)
 
@@ -202,11 +210,12 @@ class Laser2DFrontend:
     def checkpoint(self) -> tuple:
         """The frontend's state now (keyframes are never changed once made: a shallow copy)."""
         return (tuple(self.keyframes), self._reference, self._next_key, self._last_local, self._last_odom,
-                self.matched, self.fallbacks)
+                self._last_step, self.matched, self.fallbacks, self.recovered)
 
     def rollback(self, state: tuple) -> None:
         """Back to a ``checkpoint``: a scan that could not be taken leaves no trace."""
-        kfs, self._reference, self._next_key, self._last_local, self._last_odom, self.matched, self.fallbacks = state
+        (kfs, self._reference, self._next_key, self._last_local, self._last_odom, self._last_step,
+         self.matched, self.fallbacks, self.recovered) = state
         self.keyframes = deque(kfs, maxlen=self.config.local_map_keyframes)
 
     def restore(self, keyframes: list[tuple[int, float, np.ndarray, np.ndarray]], next_key: int,
@@ -233,6 +242,26 @@ class Laser2DFrontend:
         self._reference = self.matcher.build_reference(
             [(between(kf.local_pose, k.local_pose), k.features) for k in self.keyframes])
         return kf
+
+    def _other_guesses(self, points: np.ndarray, anchor: Keyframe, motion) -> MatchResult | None:
+        """When the match from odometry's guess fails, odometry itself may be wrong: a wheel
+        encoder that reads reversing as forward driving (FR079), a slip, a stall. Try the
+        robot standing still since the last scan, going on as it went (constant velocity) and
+        odometry's translation reversed; keep the best match that clears a stricter bar
+        (the scan must explain most of itself, and pin down every direction)."""
+        cfg = self.config
+        step = self._last_step if self._last_step is not None else np.zeros(3)
+        guesses = (self._last_local, compose(self._last_local, step),
+                   compose(self._last_local, np.array([-motion[0], -motion[1], motion[2]])))
+        best = None
+        for g in guesses:
+            m = self.matcher.match(self._reference, points, between(anchor.local_pose, g))
+            if m.usable(max(cfg.retry_inlier_ratio, cfg.min_inlier_ratio)) and \
+                    (best is None or m.inlier_ratio > best.inlier_ratio):
+                best = m
+        if best is not None:
+            self.recovered += 1
+        return best
 
     def _with_odometry(self, pose, cov, guess, anchor):
         """A degenerate match (a corridor's length) fused with the odometry guess.

@@ -10,19 +10,18 @@ import typer
 from pydantic import ValidationError
 
 from proto.errors import BadInput, DataError, first_problem
-from service.cli.common import (PASSWORD_OPT, TLS_CA_OPT, USER_OPT, app, _client_settings,
+from service.cli.common import (Conn, app, _client_settings,
                                 console, _fetch_map, _handled, map_app, _need_file, _progress, _write_map, _write_trajectory)
 
 
 @app.command()
 def status(
-    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
-                                                "(default: tcp/127.0.0.1:7447)"),
+    connect: Optional[list[str]] = Conn.CONNECT,
     robot: Optional[str] = typer.Option(None, "--robot", help="only this robot"),
     timeout: float = typer.Option(5.0, "--timeout"),
-    user: Optional[str] = USER_OPT,
-    password_file: Optional[Path] = PASSWORD_OPT,
-    tls_ca: Optional[Path] = TLS_CA_OPT,
+    user: Optional[str] = Conn.USER,
+    password_file: Optional[Path] = Conn.PASSWORD,
+    tls_ca: Optional[Path] = Conn.TLS_CA,
 ) -> None:
     """Query a running service's status."""
     with _handled():
@@ -50,12 +49,11 @@ def status(
 def map_save(
     robot: str = typer.Argument(..., help="robot whose map to save"),
     path: Path = typer.Argument(..., metavar="FILE", help="map file to write (.zlmap)"),
-    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
-                                                "(default: tcp/127.0.0.1:7447)"),
+    connect: Optional[list[str]] = Conn.CONNECT,
     timeout: float = typer.Option(60.0, "--timeout"),
-    user: Optional[str] = USER_OPT,
-    password_file: Optional[Path] = PASSWORD_OPT,
-    tls_ca: Optional[Path] = TLS_CA_OPT,
+    user: Optional[str] = Conn.USER,
+    password_file: Optional[Path] = Conn.PASSWORD,
+    tls_ca: Optional[Path] = Conn.TLS_CA,
 ) -> None:
     """Write a robot's graph and keyframe scans to FILE, for `zenloc serve --map FILE`."""
     with _handled():
@@ -91,11 +89,11 @@ def relocalize(
     theta: Optional[float] = typer.Option(None, "--theta", help="rad"),
     sigma_xy: float = typer.Option(1.0, "--sigma-xy"),
     sigma_theta: float = typer.Option(0.35, "--sigma-theta"),
-    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable)"),
+    connect: Optional[list[str]] = Conn.CONNECT,
     timeout: float = typer.Option(30.0, "--timeout"),
-    user: Optional[str] = USER_OPT,
-    password_file: Optional[Path] = PASSWORD_OPT,
-    tls_ca: Optional[Path] = TLS_CA_OPT,
+    user: Optional[str] = Conn.USER,
+    password_file: Optional[Path] = Conn.PASSWORD,
+    tls_ca: Optional[Path] = Conn.TLS_CA,
 ) -> None:
     """Search the saved map for the robot's latest scan (the kidnapped robot)."""
     with _handled():

@@ -12,8 +12,7 @@ from rich.table import Table
 
 from evaluation.relations import CARTOGRAPHER_PUBLISHED, evaluate, relations_within
 from proto.errors import BadInput, DataError
-from service.cli.common import (LOG_HELP, MATCHER_HELP, ODOM_TOPIC_OPT, PASSWORD_OPT, SCAN_TOPIC_OPT, TLS_CA_OPT,
-                                TRAJECTORY_FORMAT_HELP, USER_OPT, app, _client_settings, console, _dataset,
+from service.cli.common import (Conn, LOG_HELP, MATCHER_HELP, ODOM_TOPIC_OPT, SCAN_TOPIC_OPT, TRAJECTORY_FORMAT_HELP, app, _client_settings, console, _dataset,
                                 _default_robot, _fetch_map, _handled, _metric_dict, _need_file, _need_input, _replay_any, _progress,
                                 _read_input, _read_log, _read_relations, _read_trajectory, _setup_logging,
                                 _trajectory_format, _write_json, _write_map, _write_trajectory)
@@ -135,8 +134,7 @@ def _peak_rss(figures: dict) -> None:
 def replay(
     log_path: Path = typer.Argument(..., metavar="LOG", help=LOG_HELP),
     robot: Optional[str] = typer.Option(None, "--robot", help="robot name (default: from the log's file name)"),
-    connect: Optional[list[str]] = typer.Option(None, "--connect", help="service endpoint (repeatable) "
-                                                "(default: tcp/127.0.0.1:7447)"),
+    connect: Optional[list[str]] = Conn.CONNECT,
     mode: str = typer.Option("peer", "--mode", help="zenoh mode of this session: peer or client"),
     realtime: bool = typer.Option(False, "--realtime", help="pace by the log's stamps"),
     seconds: Optional[float] = typer.Option(None, "--seconds", help="replay only the first N s of the log"),
@@ -150,9 +148,9 @@ def replay(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
     scan_topic: Optional[str] = SCAN_TOPIC_OPT,
     odom_topic: Optional[str] = ODOM_TOPIC_OPT,
-    user: Optional[str] = USER_OPT,
-    password_file: Optional[Path] = PASSWORD_OPT,
-    tls_ca: Optional[Path] = TLS_CA_OPT,
+    user: Optional[str] = Conn.USER,
+    password_file: Optional[Path] = Conn.PASSWORD,
+    tls_ca: Optional[Path] = Conn.TLS_CA,
     log_level: str = typer.Option("WARNING", "--log-level"),
 ) -> None:
     """Replay a CARMEN log or a ROS bag to a running service; print and save the result."""
