@@ -3,9 +3,12 @@ graph, and the SE-Sync objective (Rosen et al., IJRR 2019) to compare with publi
 
 ``write_g2o`` writes the same structure back (g2o's own tags).
 
-Supported lines: VERTEX_SE2 / EDGE_SE2 and VERTEX2 / EDGE2 (TORO) in 2D, VERTEX_SE3:QUAT /
-EDGE_SE3:QUAT in 3D; anything else (FIX, EQUIV, landmarks) is ignored. Information matrices
-are kept as written, in the file's tangent order (translation block first).
+Supported lines: VERTEX_SE2 / EDGE_SE2 (g2o) and VERTEX2 / EDGE2 (TORO; iSAM's EDGE2 too, see
+read_g2o) in 2D, VERTEX_SE3:QUAT / EDGE_SE3:QUAT (g2o) and VERTEX3 / EDGE3 (TORO: x y z roll
+pitch yaw) in 3D; lines may come in any order, ids need not be contiguous; anything else
+(comments, FIX, EQUIV, landmarks, parameters) is ignored. Information matrices are kept as
+written, in the file's tangent order (translation block first). A file that cannot be a pose
+graph raises G2oError (a ValueError) naming the line.
 """
 
 from __future__ import annotations
@@ -40,6 +43,9 @@ class PoseGraphData:
     rel_translations: np.ndarray  # (M, d)
     information: np.ndarray     # (M, k, k), k = 3 or 6, file order (translation first)
     name: str = ""
+    # What the reader had to decide about the file (repeated vertices, vertices no VERTEX line
+    # declares, iSAM's EDGE2 convention), one sentence each, for the user to see.
+    notes: tuple[str, ...] = ()
 
     @property
     def num_poses(self) -> int:
@@ -51,8 +57,11 @@ class PoseGraphData:
 
     @property
     def odometry(self) -> np.ndarray:
-        """Edges between consecutive vertex ids: the odometry chain; the rest are loop closures."""
-        return np.abs(self.ids[self.j] - self.ids[self.i]) == 1
+        """Edges between consecutive vertices (rows: ids in increasing order, so with contiguous
+        ids, ids k and k+1): the odometry chain; the rest are loop closures. Rows, not ids, so
+        that a file whose ids have gaps (other kinds of vertex removed, e.g. gtsam's
+        victoriaPark_reduced_1k.g2o) keeps its chain."""
+        return np.abs(self.j - self.i) == 1
 
     def with_poses(self, rotations: np.ndarray, translations: np.ndarray) -> PoseGraphData:
         return replace(self, rotations=np.asarray(rotations, float), translations=np.asarray(translations, float),
@@ -108,8 +117,13 @@ def yaw(R: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- reading
 
+class G2oError(ValueError):
+    """A file that cannot be read as a pose graph; the message names the (1-based) line."""
+
+
 _TAGS_2D = {"VERTEX_SE2": 4, "VERTEX2": 4, "EDGE_SE2": 11, "EDGE2": 11}
-_TAGS_3D = {"VERTEX_SE3:QUAT": 8, "EDGE_SE3:QUAT": 30}
+# VERTEX3 id x y z roll pitch yaw; EDGE3 i j x y z roll pitch yaw + 21 (TORO 3D, gtsam's readG2o)
+_TAGS_3D = {"VERTEX_SE3:QUAT": 8, "EDGE_SE3:QUAT": 30, "VERTEX3": 7, "EDGE3": 29}
 
 
 # Lines of these tags are skipped by the fast path (they carry no pose data we read).
@@ -177,10 +191,12 @@ def _columns(flat: list[str], width: int, ints: int) -> np.ndarray:
 
 
 def _table(text: str, tag: str, width: int) -> np.ndarray:
-    """The numbers of every `tag` line as a (lines, width) array (the general path of _tables)."""
+    """The numbers of every `tag` line as a (lines, width) array (the general path of _tables).
+    ValueError when a line has the wrong count or a token that is not a number."""
     if tag not in text:
         return np.zeros((0, width))
-    rows = re.findall(r"^[ \t]*" + re.escape(tag) + r"[ \t]+([^\r\n]*)", text, re.M)
+    # the tag, then whitespace or the line's end (a bare tag is a line with 0 numbers)
+    rows = re.findall(r"^[ \t]*" + re.escape(tag) + r"(?![^ \t\r\n])([^\r\n]*)", text, re.M)
     if not rows:
         return np.zeros((0, width))
     flat = np.array(" ".join(rows).split(), dtype=float)
@@ -190,14 +206,114 @@ def _table(text: str, tag: str, width: int) -> np.ndarray:
 
 
 def _tables(text: str, widths: dict[str, int]) -> dict[str, np.ndarray]:
-    """{tag: (lines, width) numbers} for the tags in widths; other lines are ignored.
+    """{tag: (lines, width) numbers} for the tags in widths, rows in file order; other lines are
+    ignored. G2oError (naming the line) for a line of a known tag that is not `width` numbers.
 
     float() on each number is the floor (~0.15-0.2 us a number here; gtsam's C++ reader takes
     about as long per number), so nothing else may cost per number or per line: a file made of
     runs of known tags is split once and sliced; any other file (comments, unknown tags, many
     interleaved runs) goes through one regex pass per tag."""
-    fast = _tables_by_runs(text, widths)
-    return fast if fast is not None else {t: _table(text, t, w) for t, w in widths.items()}
+    try:
+        fast = _tables_by_runs(text, widths)
+    except ValueError:                   # a token that is not a number where a number must be
+        fast = None
+    if fast is not None:
+        return fast
+    out = {}
+    for t, w in widths.items():
+        try:
+            out[t] = _table(text, t, w)
+        except ValueError:
+            raise _bad_line(text, t, w) from None
+    return out
+
+
+def _bad_line(text: str, tag: str, width: int) -> G2oError:
+    """The error for the first `tag` line that is not `width` numbers (error paths only)."""
+    for n, line in enumerate(text.split("\n"), 1):
+        tok = line.split()
+        if not tok or tok[0] != tag:
+            continue
+        if len(tok) - 1 != width:
+            return G2oError(f"line {n}: {tag} needs {width} numbers, found {len(tok) - 1}")
+        for x in tok[1:]:
+            try:
+                float(x)
+            except ValueError:
+                return G2oError(f"line {n}: {tag}: {x!r} is not a number")
+    return G2oError(f"{tag}: expected {width} numbers per line")
+
+
+def _line_of(text: str, tag: str, k: int) -> int | None:
+    """The (1-based) line number of the k-th `tag` line (error and note paths only)."""
+    seen = -1
+    for n, line in enumerate(text.split("\n"), 1):
+        tok = line.split(None, 1)
+        if tok and tok[0] == tag:
+            seen += 1
+            if seen == k:
+                return n
+    return None
+
+
+class _Rows:
+    """Rows stacked from several tags' tables, traced back to their lines."""
+
+    def __init__(self, text: str, tables: dict[str, np.ndarray], tags: tuple[str, ...]):
+        self.text, self.tags = text, tags
+        self.counts = np.cumsum([0] + [len(tables[t]) for t in tags])
+
+    def line(self, row: int) -> str:
+        k = int(np.searchsorted(self.counts, row, "right") - 1)
+        tag = self.tags[k]
+        return f"line {_line_of(self.text, tag, row - int(self.counts[k]))} ({tag})"
+
+
+def _check_numbers(text: str, tag: str, a: np.ndarray, ids: int) -> None:
+    """Every number finite, the first `ids` columns whole non-negative ids (gtsam keys)."""
+    if not len(a):
+        return
+    idv = a[:, :ids]
+    with np.errstate(invalid="ignore"):
+        bad_id = ((idv < 0) | (idv != np.floor(idv)) | (idv >= 2.0 ** 53)).any(1)
+    bad = ~np.isfinite(a).all(1) | bad_id
+    if bad.any():
+        k = int(np.argmax(bad))
+        if not np.isfinite(a[k]).all():
+            what = "a number is not finite"
+        else:
+            x = idv[k]
+            what = f"id {x[(x < 0) | (x != np.floor(x)) | (x >= 2.0 ** 53)][0]:g} is not a non-negative integer"
+        raise G2oError(f"line {_line_of(text, tag, k)}: {tag}: {what}")
+
+
+def _first_not_psd(info: np.ndarray) -> int:
+    """The index of the first information matrix that is not positive semidefinite, or -1.
+
+    Eigenvalues down to -1e-6 of the largest entry count as rounding (files keep ~6 digits).
+    Only the distinct non-diagonal matrices are decomposed (most files have a handful)."""
+    if not len(info):
+        return -1
+    k = info.shape[1]
+    diag = np.diagonal(info, axis1=1, axis2=2)
+    bad = (diag < 0).any(1)
+    full = np.flatnonzero(np.any(info * (1 - np.eye(k)) != 0, axis=(1, 2)) & ~bad)
+    if len(full):
+        first, inverse = _unique_rows(info[full])
+        U = info[full][first]
+        low = np.linalg.eigvalsh(U).min(1) < -1e-6 * np.abs(U).max(axis=(1, 2))
+        bad[full[low[inverse]]] = True
+    return int(np.argmax(bad)) if bad.any() else -1
+
+
+def _rpy_to_rot(roll: np.ndarray, pitch: np.ndarray, yaw_: np.ndarray) -> np.ndarray:
+    """TORO's / gtsam's Rot3::Ypr: Rz(yaw) Ry(pitch) Rx(roll), (N, 3, 3)."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw_), np.sin(yaw_)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
 
 
 def _information(vals: np.ndarray, triu: list[tuple[int, int]], k: int) -> np.ndarray:
@@ -207,36 +323,101 @@ def _information(vals: np.ndarray, triu: list[tuple[int, int]], k: int) -> np.nd
     return info
 
 
+def _checked_information(rows: _Rows, parts: list[np.ndarray]) -> np.ndarray:
+    info = np.concatenate(parts)
+    bad = _first_not_psd(info)
+    if bad >= 0:
+        raise G2oError(f"{rows.line(bad)}: the information matrix is not positive semidefinite")
+    return info
+
+
+def _quaternions(rows: _Rows, q: np.ndarray) -> np.ndarray:
+    """q: the first tag's rows of `rows`."""
+    zero = np.linalg.norm(q, axis=1) < 1e-12
+    if zero.any():
+        raise G2oError(f"{rows.line(int(np.argmax(zero)))}: the quaternion is zero")
+    return quat_to_rot(q)
+
+
 def read_g2o(path: str | Path) -> PoseGraphData:
     """Read a 2D or 3D g2o (or TORO .graph) pose graph.
 
-    Without vertices (or with some missing) the initial estimate is the odometry chain:
-    composed along a spanning tree of the edges from the lowest id.
+    Lines may come in any order (edges before vertices) and ids need not be contiguous: rows are
+    the sorted ids. A vertex declared more than once takes its last line's pose. A vertex that
+    edges use but no VERTEX line declares gets its initial guess composed along the edges from
+    the nearest declared vertex (gtsam's readG2o likewise composes it from the edge's tail);
+    without any VERTEX line the guess is the odometry chain (composed along a spanning tree of
+    the edges from the lowest id). Vertices without edges are kept. FIX lines are ignored (the
+    solver anchors each connected component itself).
+
+    EDGE2 carries six numbers in two conventions: TORO's information (I11 I12 I22 I33 I13 I23)
+    and iSAM's square-root information R (upper triangle, row by row; information R^T R, as in
+    gtsam's Data/w20000.txt). TORO's is read unless a matrix read that way is not positive
+    semidefinite; then the whole file is read as iSAM's, and a note says so.
+
+    G2oError (a ValueError) names the line of the first thing wrong: a line of a known tag with
+    the wrong count or a non-number, a non-finite number, an id that is not a non-negative
+    integer, a zero quaternion, an information matrix that is not positive semidefinite, 2D and
+    3D lines mixed, no pose-graph line at all. `notes` lists what the reader decided.
     """
     path = Path(path)
-    text = path.read_text()
+    text = path.read_text(errors="replace")
     tables = _tables(text, {**_TAGS_2D, **_TAGS_3D})
-    se2 = {t: tables[t] for t in _TAGS_2D}
-    se3 = {t: tables[t] for t in _TAGS_3D}
-    has2, has3 = any(len(a) for a in se2.values()), any(len(a) for a in se3.values())
-    if has2 and has3:
-        raise ValueError(f"{path}: mixes 2D and 3D poses")
-    if has3:
-        v, e = se3["VERTEX_SE3:QUAT"], se3["EDGE_SE3:QUAT"]
-        dim, vid, vR, vt = 3, v[:, 0], quat_to_rot(v[:, 4:8]), v[:, 1:4]
-        ei, ej, eR, et = e[:, 0], e[:, 1], quat_to_rot(e[:, 5:9]), e[:, 2:5]
-        info = _information(e[:, 9:], _TRIU_SE3, 6)
-    elif has2:
-        v = np.vstack([se2["VERTEX_SE2"], se2["VERTEX2"]])
-        eg, et_ = se2["EDGE_SE2"], se2["EDGE2"]
+    for tag, a in tables.items():
+        _check_numbers(text, tag, a, 2 if tag.startswith("EDGE") else 1)
+    two = [t for t in _TAGS_2D if len(tables[t])]
+    three = [t for t in _TAGS_3D if len(tables[t])]
+    if two and three:
+        raise G2oError(f"mixes 2D lines ({two[0]} on line {_line_of(text, two[0], 0)}) and 3D lines "
+                       f"({three[0]} on line {_line_of(text, three[0], 0)})")
+    if not two and not three:
+        raise G2oError("no pose-graph lines (VERTEX_SE2 / EDGE_SE2, VERTEX2 / EDGE2, VERTEX_SE3:QUAT / "
+                       "EDGE_SE3:QUAT, VERTEX3 / EDGE3)")
+    notes = []
+    if two:
+        dim, vtags, etags = 2, ("VERTEX_SE2", "VERTEX2"), ("EDGE_SE2", "EDGE2")
+        vrows, erows = _Rows(text, tables, vtags), _Rows(text, tables, etags)
+        v = np.vstack([tables[t] for t in vtags])
+        vR, vt = rot2(v[:, 3]), v[:, 1:3]
+        eg, et_ = tables["EDGE_SE2"], tables["EDGE2"]
         e = np.vstack([eg, et_])
-        info = np.concatenate([_information(eg[:, 5:], _TRIU_G2O_SE2, 3),
-                               _information(et_[:, 5:], _TRIU_TORO, 3)])
-        dim, vid, vR, vt = 2, v[:, 0], rot2(v[:, 3]), v[:, 1:3]
-        ei, ej, eR, et = e[:, 0], e[:, 1], rot2(e[:, 4]), e[:, 2:4]
+        toro = _information(et_[:, 5:], _TRIU_TORO, 3)
+        bad = _first_not_psd(toro)
+        if bad >= 0:
+            R = _information(et_[:, 5:], _TRIU_G2O_SE2, 3) * np.triu(np.ones((3, 3)))
+            toro = np.swapaxes(R, 1, 2) @ R
+            notes.append(f"EDGE2 read as iSAM's (upper triangle of the square-root information): read as TORO's "
+                         f"(information I11 I12 I22 I33 I13 I23), the matrix on line "
+                         f"{_line_of(text, 'EDGE2', bad)} is not positive semidefinite")
+        info = _checked_information(erows, [_information(eg[:, 5:], _TRIU_G2O_SE2, 3), toro])
+        eR, et = rot2(e[:, 4]), e[:, 2:4]
     else:
-        raise ValueError(f"{path}: no SE2/SE3 edges")
-    ei, ej, vid = ei.astype(np.int64), ej.astype(np.int64), vid.astype(np.int64)
+        dim, vtags, etags = 3, ("VERTEX_SE3:QUAT", "VERTEX3"), ("EDGE_SE3:QUAT", "EDGE3")
+        vrows, erows = _Rows(text, tables, vtags), _Rows(text, tables, etags)
+        vq, v3 = tables["VERTEX_SE3:QUAT"], tables["VERTEX3"]
+        eq, e3 = tables["EDGE_SE3:QUAT"], tables["EDGE3"]
+        v = np.vstack([vq[:, :4], v3[:, :4]])
+        vR = np.concatenate([_quaternions(vrows, vq[:, 4:8]), _rpy_to_rot(v3[:, 4], v3[:, 5], v3[:, 6])])
+        vt = v[:, 1:4]
+        e = np.vstack([eq[:, :5], e3[:, :5]])
+        eR = np.concatenate([_quaternions(erows, eq[:, 5:9]), _rpy_to_rot(e3[:, 5], e3[:, 6], e3[:, 7])])
+        et = e[:, 2:5]
+        info = _checked_information(erows, [_information(eq[:, 9:], _TRIU_SE3, 6),
+                                            _information(e3[:, 8:], _TRIU_SE3, 6)])
+    vid = v[:, 0].astype(np.int64)
+    ei, ej = e[:, 0].astype(np.int64), e[:, 1].astype(np.int64)
+    uniq, last_rev = np.unique(vid[::-1], return_index=True)
+    if len(uniq) < len(vid):
+        last = len(vid) - 1 - last_rev                  # each id's last declaration, ids sorted
+        of = last[np.searchsorted(uniq, vid)]           # per line: its id's last line
+        differs = (np.abs(vt - vt[of]).max(1) > 0) | (np.abs(vR - vR[of]).max(axis=(1, 2)) > 0)
+        if differs.any():
+            k = int(np.argmax(differs))
+            ids_differ = np.unique(vid[differs])
+            notes.append(f"{len(ids_differ)} vertices are declared more than once with different poses "
+                         f"(first: id {vid[k]}, {vrows.line(k)} and {vrows.line(int(of[k]))}): the last "
+                         "declaration is used")
+        vid, vR, vt = vid[last], vR[last], vt[last]
     ids = np.unique(np.concatenate([vid, ei, ej]))
     d = dim
     R0 = np.broadcast_to(np.eye(d), (len(ids), d, d)).copy()
@@ -247,18 +428,31 @@ def read_g2o(path: str | Path) -> PoseGraphData:
                       i=np.searchsorted(ids, ei), j=np.searchsorted(ids, ej),
                       rel_rotations=eR, rel_translations=et, information=info, name=path.stem)
     if not g.has_initial:
-        R0, t0 = odometry_chain(g)
+        declared = np.zeros(len(ids), bool)
+        declared[rows_v] = True
+        R0, t0 = odometry_chain(g, known=declared if declared.any() else None)
         g = replace(g, rotations=R0, translations=t0)
-    return g
+        if declared.any():
+            m = ids[~declared][0]
+            k = int(np.flatnonzero((ei == m) | (ej == m))[0])
+            notes.append(f"{int((~declared).sum())} of {len(ids)} vertices have no VERTEX line (first: id {m}, "
+                         f"used on {erows.line(k)}): their initial guess is composed along the edges from the "
+                         "declared ones")
+    return replace(g, notes=tuple(notes)) if notes else g
 
 
-def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None,
+                   known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Compose the measurements along a spanning tree from row 0 (at the identity).
 
     The tree is a minimum spanning tree over the edges in mask (default: all) where odometry
     edges are cheap and loops dear: with an unbroken odometry chain this is dead reckoning,
-    and gaps are bridged by as few loop closures as possible. Vertices that no edge reaches
-    stay at the identity.
+    and gaps are bridged by as few loop closures as possible. Each connected component starts
+    from its lowest row at the identity; vertices that no edge reaches stay at the identity.
+
+    known: per-row mask of poses g already has (the file's vertices): they keep them, and the
+    tree grows from them (each is a root), so that every other vertex is composed from the
+    nearest known one; only components without a known vertex start at the identity.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
@@ -273,20 +467,27 @@ def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None) -> tuple[np
     first[1:] = (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])
     lo, hi, cost, idx = lo[first], hi[first], cost[first], idx[first]
     n = g.num_poses
-    tree = minimum_spanning_tree(coo_matrix((cost, (lo, hi)), shape=(n, n)).tocsr())
     edge_of = dict(zip(zip(lo.tolist(), hi.tolist()), idx.tolist()))
     d = g.dim
     R = np.broadcast_to(np.eye(d), (n, d, d)).copy()
     t = np.zeros((n, d))
-    seen = np.zeros(n, bool)
+    seeds = np.flatnonzero(known) if known is not None else np.zeros(0, np.int64)
+    # Known rows hang from a virtual root n by edges cheaper than any real one.
+    rows_, cols_ = np.concatenate([lo, seeds]), np.concatenate([hi, np.full(len(seeds), n)])
+    cost = np.concatenate([cost, np.full(len(seeds), 1e-6)])
+    tree = minimum_spanning_tree(coo_matrix((cost, (rows_, cols_)), shape=(n + 1, n + 1)).tocsr())
+    R[seeds], t[seeds] = g.rotations[seeds], g.translations[seeds]
+    seen = np.zeros(n + 1, bool)
     sym = tree + tree.T
-    for root in range(n):                                 # one tree per connected component
+    for root in ([n] if len(seeds) else []) + list(range(n)):   # one tree per connected component
         if seen[root]:
             continue
         nodes, pred = breadth_first_order(sym, root, directed=False, return_predecessors=True)
         seen[nodes] = True
         for b in nodes[1:].tolist():
             a = int(pred[b])
+            if a == n:                                    # a known row: keeps its pose
+                continue
             e = edge_of[(min(a, b), max(a, b))]
             Rm, tm = g.rel_rotations[e], g.rel_translations[e]
             if g.i[e] == a:                               # T_b = T_a T_ab
@@ -295,7 +496,6 @@ def odometry_chain(g: PoseGraphData, mask: np.ndarray | None = None) -> tuple[np
                 R[b] = R[a] @ Rm.T
                 t[b] = t[a] - R[b] @ tm
     return R, t
-
 
 # ---------------------------------------------------------------- writing
 
@@ -407,19 +607,28 @@ def to_values(g: PoseGraphData, rotations=None, translations=None) -> gtsam.Valu
     return values
 
 
+def _rows_of(keys: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    rows = np.searchsorted(keys, ids)
+    ok = rows < len(keys)
+    ok[ok] = keys[rows[ok]] == ids[ok]
+    if not ok.all():
+        raise KeyError(f"the values lack {int((~ok).sum())} of the graph's vertices (first: id {ids[~ok][0]})")
+    return rows
+
+
 def from_values(g: PoseGraphData, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
-    """(rotations, translations) of the graph's vertices, rows as in g."""
+    """(rotations, translations) of the graph's vertices, rows as in g; KeyError if one is missing."""
     keys = np.asarray(values.keys(), np.int64)           # sorted, as extractPose2/3 return them
     if g.dim == 2:
         p = gtsam.utilities.extractPose2(values)
         if len(p) != len(keys):                          # other kinds of values in there too
             keys = np.array(sorted(gtsam.utilities.allPose2s(values).keys()), np.int64)
-        rows = np.searchsorted(keys, g.ids)
+        rows = _rows_of(keys, g.ids)
         return rot2(p[rows, 2]), p[rows, :2].copy()
     p = gtsam.utilities.extractPose3(values)
     if len(p) != len(keys):
         keys = np.array(sorted(gtsam.utilities.allPose3s(values).keys()), np.int64)
-    rows = np.searchsorted(keys, g.ids)
+    rows = _rows_of(keys, g.ids)
     return p[rows, :9].reshape(-1, 3, 3), p[rows, 9:].copy()
 
 
@@ -508,7 +717,7 @@ def inject_false_loops(g: PoseGraphData, fraction: float, rng: np.random.Generat
     n = int(round(fraction / (1 - fraction) * n_true))
     a = rng.integers(0, g.num_poses, size=4 * n + 16)
     b = rng.integers(0, g.num_poses, size=4 * n + 16)
-    ok = np.abs(g.ids[a] - g.ids[b]) > 1
+    ok = np.abs(a - b) > 1                      # not an odometry pair (rows, as g.odometry)
     a, b = a[ok][:n], b[ok][:n]
     d = g.dim
     t = rng.uniform(-max_translation, max_translation, size=(n, d))
