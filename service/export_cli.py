@@ -102,9 +102,11 @@ def graph_optimize(
                                 "then GNC with truncated least squares); OUT keeps the edges kept"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar on stderr"),
 ) -> None:
-    """Optimize a g2o pose graph with zenloc's batch solver (chordal initialization, then LM)."""
+    """Optimize a g2o pose graph with zenloc's batch solver (chordal initialization, then LM;
+    LM from the file's own guess too when that is cheap or the first result is in doubt: the
+    lower error wins, and `init` says which)."""
     with _handled():
-        from graph.batch import BatchConfig, solve  # noqa: PLC0415
+        from graph.batch import BatchConfig, SolveError, solve  # noqa: PLC0415
         from graph.g2o import read_g2o, write_g2o  # noqa: PLC0415
 
         _need_file(source, "pose graph")
@@ -115,7 +117,10 @@ def graph_optimize(
             except (OSError, ValueError) as exc:
                 raise DataError(f"cannot read {source}: {exc}") from None
             update(1, 3)
-            r = solve(g, BatchConfig(robust=robust))
+            try:
+                r = solve(g, BatchConfig(robust=robust))
+            except SolveError as exc:
+                raise DataError(f"cannot optimize {source}: {exc}") from None
             update(2, 3)
             result = g.with_poses(r.rotations, r.translations)
             if robust:
@@ -126,8 +131,11 @@ def graph_optimize(
                 raise DataError(f"cannot write {out}: {exc}") from None
             update(3, 3)
         dropped = f", {g.num_edges - result.num_edges} edges rejected" if robust else ""
-        console.print(f"{source.name}: {g.num_poses} poses, {g.num_edges} edges ({g.dim}D), init {r.init}, "
-                      f"{r.iterations} LM iterations, error {r.error:.6g}{dropped}, "
+        parts = f", {r.components} connected components" if r.components > 1 else ""
+        for note in g.notes:
+            console.print(f"{source.name}: note: {note}", highlight=False)
+        console.print(f"{source.name}: {g.num_poses} poses, {g.num_edges} edges ({g.dim}D){parts}, "
+                      f"init {r.init_summary()}, {r.iterations} LM iterations, error {r.error:.6g}{dropped}, "
                       f"{r.seconds['total']:.2f} s -> {out}", highlight=False)
 
 
