@@ -81,11 +81,13 @@ class BatchConfig(BaseModel):
     # Plain mode: LM also runs from the file's own guess (plain gtsam LM's start; the odometry
     # chain when the file has no vertices) and the lower error wins, when "always"; when "auto"
     # (and init "auto") if the graph is small (edges x dof <= compare_dof) or the first solve is
-    # suspicious: its initialization failed, its LM stopped at max_iterations, or the file's
-    # guess already starts below file_competitive x the first solve's final error. An explicit
-    # init, or "never": the file's guess only as a fallback when that init fails.
+    # suspicious: its LM took compare_iterations or more (a start far from the minimum it found:
+    # the shared graphs take 1-12 from chordal), or the file's guess already starts below
+    # file_competitive x the first solve's final error (LM descends: it can only end lower).
+    # An explicit init, or "never": the file's guess only as a fallback when that init fails.
     compare_file: str = Field("auto", pattern="^(auto|always|never)$")
     compare_dof: int = Field(1000, ge=0)
+    compare_iterations: int = Field(25, ge=1)
     file_competitive: float = Field(10.0, ge=0)
 
 
@@ -510,8 +512,8 @@ def solve(g: PoseGraphData, config: BatchConfig | None = None) -> BatchResult:
 
 def _attempt(g: PoseGraphData, method: str, config: BatchConfig, edges, info: np.ndarray, rows: np.ndarray,
              diagonal: bool):
-    """Initialization `method`, then LM, on edges + the gauge priors: (Attempt, values) or
-    (failed Attempt, None) when gtsam raised or the result is not finite."""
+    """Initialization `method`, then LM, on edges + the gauge priors: (Attempt, values, (R, t))
+    or (failed Attempt, None, None) when gtsam raised or the result is not finite."""
     t = time.perf_counter()
     try:
         chain = odometry_chain(g) if method == "odometry" else None
@@ -519,29 +521,47 @@ def _attempt(g: PoseGraphData, method: str, config: BatchConfig, edges, info: np
         graph = _anchored(edges, priors)
         start = initial_values(g, method, priors, graph, diagonal, chain, info)
         t_init = time.perf_counter() - t
-        f0 = edges.error(start)
+        lm = gtsam.LevenbergMarquardtOptimizer(graph, start, _lm_params(config))   # a missing key raises
+        f0 = lm.error() - sum(f.error(start) for f in priors)
         if not np.isfinite(f0):
             raise ArithmeticError(f"the {method} initialization is not finite")
-        lm = gtsam.LevenbergMarquardtOptimizer(graph, start, _lm_params(config))
         values = lm.optimize()
-        f = edges.error(values)
+        f = lm.error() - sum(f.error(values) for f in priors)
         if not np.isfinite(f):
             raise ArithmeticError("LM ended at a non-finite error")
-        from_values(g, values)                              # every vertex there (else KeyError)
+        poses = from_values(g, values)                      # every vertex there (else KeyError)
     except _SOLVE_ERRORS as exc:
-        return Attempt(method, failure=_why(exc), seconds=time.perf_counter() - t), None
+        return Attempt(method, failure=_why(exc), seconds=time.perf_counter() - t), None, None
     return Attempt(method, float(f), float(f0), lm.iterations(), seconds=time.perf_counter() - t,
-                   init_seconds=t_init), values
+                   init_seconds=t_init), values, poses
+
+
+def _guess_error(g: PoseGraphData, info: np.ndarray) -> float:
+    """gtsam's error of the edges at g's own poses (the file's guess), each edge's error pose
+    taken to first order (rotation angle-axis, translation as is): in numpy, since to_values +
+    error() cost a Values insert per vertex (57 ms on city10000); enough to compare starts."""
+    if g.dim == 2:
+        X = _se2(g.translations, yaw(g.rotations))
+        return 0.5 * float(_se2_squared_errors(g, X, np.arange(g.num_edges), info).sum())
+    Ri, Rj, ti, tj = g.rotations[g.i], g.rotations[g.j], g.translations[g.i], g.translations[g.j]
+    Rz = g.rel_rotations
+    E = np.swapaxes(Rz, 1, 2) @ np.swapaxes(Ri, 1, 2) @ Rj                  # Z^-1 Xi^-1 Xj, rotation
+    dt = np.einsum("mba,mb->ma", Rz, np.einsum("mba,mb->ma", Ri, tj - ti) - g.rel_translations)
+    w = 0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], -1)
+    s = np.linalg.norm(w, axis=1)                                           # sin(angle)
+    angle = np.arctan2(s, (np.trace(E, axis1=1, axis2=2) - 1) / 2)
+    e = np.concatenate([w * np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 1.0)[:, None], dt], 1)
+    return 0.5 * float(np.einsum("ma,mab,mb->", e, info, e))
 
 
 def _solve_plain(g, config, info, dof, diagonal, init, edges, rows, t0) -> BatchResult:
     attempts, results = [], {}
 
     def run(method):
-        a, values = _attempt(g, method, config, edges, info, rows, diagonal)
+        a, values, poses = _attempt(g, method, config, edges, info, rows, diagonal)
         attempts.append(a)
         if values is not None:
-            results[method] = (a, values)
+            results[method] = (a, values, poses)
 
     run(init)
     first = attempts[0]
@@ -552,22 +572,18 @@ def _solve_plain(g, config, info, dof, diagonal, init, edges, rows, t0) -> Batch
     elif init != "file" and (config.compare_file == "always" or
                              config.compare_file == "auto" and config.init == "auto"):
         # The file's guess is plain gtsam LM's start: LM from it too when that is cheap, or when
-        # the first result is in doubt (LM descends: a start below the first result's error can
-        # only end lower; a far worse start rarely does, and costs many LM iterations).
+        # the first result is in doubt (a start below its error can only end lower; a far worse
+        # start rarely does, and costs many LM iterations).
         compare = (config.compare_file == "always" or g.num_edges * dof <= config.compare_dof
-                   or first.iterations >= config.max_iterations)
+                   or first.iterations >= min(config.compare_iterations, config.max_iterations))
         if not compare:
-            try:
-                compare = edges.error(to_values(g)) < config.file_competitive * first.error
-            except _SOLVE_ERRORS:
-                compare = False
+            compare = _guess_error(g, info) < config.file_competitive * first.error
         if compare:
             run("file")
     if not results:
         raise SolveError("no initialization converged (" +
                          "; ".join(f"{a.init}: {a.failure}" for a in attempts) + ")")
-    a, values = min(results.values(), key=lambda av: av[0].error)     # ties: the first tried
-    R, t = from_values(g, values)
+    a, values, (R, t) = min(results.values(), key=lambda r: r[0].error)     # ties: the first tried
     seconds = {"init": first.init_seconds, "optimize": first.seconds - first.init_seconds,
                "others": sum(x.seconds for x in attempts[1:]), "total": time.perf_counter() - t0}
     return BatchResult(R, t, values, a.init, a.iterations, a.error, seconds, attempts=attempts,

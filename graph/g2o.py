@@ -301,8 +301,11 @@ def _first_not_psd(info: np.ndarray) -> int:
     if len(full):
         first, inverse = _unique_rows(info[full])
         U = info[full][first]
-        low = np.linalg.eigvalsh(U).min(1) < -1e-6 * np.abs(U).max(axis=(1, 2))
-        bad[full[low[inverse]]] = True
+        try:
+            np.linalg.cholesky(U)                       # all positive definite: the usual case, fast
+        except np.linalg.LinAlgError:
+            low = np.linalg.eigvalsh(U).min(1) < -1e-6 * np.abs(U).max(axis=(1, 2))
+            bad[full[low[inverse]]] = True
     return int(np.argmax(bad)) if bad.any() else -1
 
 

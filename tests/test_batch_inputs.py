@@ -254,6 +254,9 @@ def test_when_nothing_converges_the_cli_says_why(tmp_path, ring2d, monkeypatch):
         def __init__(self, *args):
             pass
 
+        def error(self):
+            return 1.0
+
         def optimize(self):
             raise RuntimeError("Indeterminate linear system detected while working near variable 3")
 
