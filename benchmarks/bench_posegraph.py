@@ -8,8 +8,10 @@ graph.g2o.sesync_objective, with kappa and tau from the diagonal blocks of each 
 matrix as SE-Sync's reader computes them (not from the marginal covariance: on intel, whose
 matrices couple translation and rotation, that gave 49.02 instead of 52.35). zenloc solves
 with weights="sesync" (isotropic weights equal to that objective to second order) from its
-chordal initialization; the "file/odometry init" column is the same solver started from the
-file's vertices (or the odometry chain when the file has none).
+chordal initialization (the "zenloc init" column: which initialization won, and what else ran:
+solve() also runs LM from the file's guess when the graph is small or the first result is in
+doubt, see BatchConfig.compare_file); the "file/odometry init" column is the same solver
+started from the file's vertices (or the odometry chain when the file has none).
 
 Time: from the file path to the optimized poses, best of --repeat, zenloc and gtsam
 alternating (which side goes first alternates too), as process CPU time: the ratio's basis,
@@ -140,7 +142,7 @@ def run(name: str, repeat: int) -> tuple:
     time_ok = tz <= TARGET_RATIO * tg
     met = "—" if p is None else ("yes" if obj_ok else "NO")
     return (name, f"{g.dim}D", f"{g.num_poses:,} / {g.num_edges:,}", f"{p:.4g}" if p else "—",
-            gap(fz, name), f"{alt}: {gap(f2, name)}" + ("" if alt_ok is None or alt_ok else " NO"),
+            gap(fz, name), r.init_summary(), f"{alt}: {gap(f2, name)}" + ("" if alt_ok is None or alt_ok else " NO"),
             f"{gap(fg, name)} [{how}]",
             f"{tz:.3f} ({r.iterations} LM it)",
             f"{tg:.3f}", f"{tz / tg:.2f}", f"{wz:.3f} / {wg:.3f} = {wz / wg:.2f}", met, "yes" if time_ok else "NO")
@@ -152,8 +154,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
-    head = ("graph", "dim", "poses / edges", "published f*", "zenloc f (gap)", "zenloc from file/odometry init",
-            "plain gtsam f (gap) [init]", "zenloc CPU s", "plain gtsam CPU s", "time ratio (CPU)",
+    head = ("graph", "dim", "poses / edges", "published f*", "zenloc f (gap)", "zenloc init",
+            "zenloc from file/odometry init", "plain gtsam f (gap) [init]", "zenloc CPU s", "plain gtsam CPU s", "time ratio (CPU)",
             "wall s: zenloc / gtsam = ratio", "objective <= 0.1 %",
             "time <= 1.1x")
     rows = []

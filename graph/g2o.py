@@ -274,6 +274,8 @@ def _check_numbers(text: str, tag: str, a: np.ndarray, ids: int) -> None:
     if not len(a):
         return
     idv = a[:, :ids]
+    if np.isfinite(a).all() and idv.min() >= 0 and idv.max() < 2.0 ** 53 and not np.mod(idv, 1).any():
+        return                                          # the usual case: whole-array reductions only
     with np.errstate(invalid="ignore"):
         bad_id = ((idv < 0) | (idv != np.floor(idv)) | (idv >= 2.0 ** 53)).any(1)
     bad = ~np.isfinite(a).all(1) | bad_id
@@ -295,9 +297,9 @@ def _first_not_psd(info: np.ndarray) -> int:
     if not len(info):
         return -1
     k = info.shape[1]
-    diag = np.diagonal(info, axis1=1, axis2=2)
-    bad = (diag < 0).any(1)
-    full = np.flatnonzero(np.any(info * (1 - np.eye(k)) != 0, axis=(1, 2)) & ~bad)
+    r, c = np.triu_indices(k, 1)
+    bad = (np.diagonal(info, axis1=1, axis2=2) < 0).any(1)
+    full = np.flatnonzero(info[:, r, c].any(1) & ~bad)
     if len(full):
         first, inverse = _unique_rows(info[full])
         U = info[full][first]
@@ -327,11 +329,14 @@ def _information(vals: np.ndarray, triu: list[tuple[int, int]], k: int) -> np.nd
 
 
 def _checked_information(rows: _Rows, parts: list[np.ndarray]) -> np.ndarray:
-    info = np.concatenate(parts)
-    bad = _first_not_psd(info)
-    if bad >= 0:
-        raise G2oError(f"{rows.line(bad)}: the information matrix is not positive semidefinite")
-    return info
+    """The information matrices of rows' tags (in order), checked and stacked."""
+    offset = 0
+    for a in parts:
+        bad = _first_not_psd(a)
+        if bad >= 0:
+            raise G2oError(f"{rows.line(offset + bad)}: the information matrix is not positive semidefinite")
+        offset += len(a)
+    return np.concatenate(parts)
 
 
 def _quaternions(rows: _Rows, q: np.ndarray) -> np.ndarray:
@@ -392,7 +397,8 @@ def read_g2o(path: str | Path) -> PoseGraphData:
             notes.append(f"EDGE2 read as iSAM's (upper triangle of the square-root information): read as TORO's "
                          f"(information I11 I12 I22 I33 I13 I23), the matrix on line "
                          f"{_line_of(text, 'EDGE2', bad)} is not positive semidefinite")
-        info = _checked_information(erows, [_information(eg[:, 5:], _TRIU_G2O_SE2, 3), toro])
+        # (toro is positive semidefinite by now: checked above, or R^T R)
+        info = np.concatenate([_checked_information(erows, [_information(eg[:, 5:], _TRIU_G2O_SE2, 3)]), toro])
         eR, et = rot2(e[:, 4]), e[:, 2:4]
     else:
         dim, vtags, etags = 3, ("VERTEX_SE3:QUAT", "VERTEX3"), ("EDGE_SE3:QUAT", "EDGE3")
