@@ -277,12 +277,13 @@ def _lago_per_component(g: PoseGraphData, info: np.ndarray, anchors: dict) -> gt
             keys.append(members)
             poses.append(np.array([[anchor.x(), anchor.y(), anchor.theta()]]))
             continue
-        e = edge_order[edge_starts[c]:edge_starts[c + 1]]
-        local = replace(g.subset(np.isin(np.arange(g.num_edges), e)), ids=np.arange(len(members)),
-                        rotations=g.rotations[members], translations=g.translations[members],
-                        has_initial=True, notes=())
-        local = replace(local, i=np.searchsorted(members, local.i), j=np.searchsorted(members, local.j))
-        graph = to_factor_graph(local, info[np.sort(e)])
+        e = np.sort(edge_order[edge_starts[c]:edge_starts[c + 1]])     # this component's edges, in order
+        local = replace(g, ids=np.arange(len(members)), rotations=g.rotations[members],
+                        translations=g.translations[members], has_initial=True, notes=(),
+                        i=np.searchsorted(members, g.i[e]), j=np.searchsorted(members, g.j[e]),
+                        rel_rotations=g.rel_rotations[e], rel_translations=g.rel_translations[e],
+                        information=g.information[e])
+        graph = to_factor_graph(local, info[e])
         graph.add(gtsam.PriorFactorPose2(0, anchor, unit))
         values = None
         if _odometric_path_spans(local):

@@ -76,7 +76,7 @@ def _ring(dim: int, rng, n: int = 30, ids=None, shift: float = 0.0, loops: int =
     ids = list(range(n)) if ids is None else list(ids)
     truth = _truth(n, dim, shift)
     pairs = [(k, k + 1) for k in range(n - 1) if k not in skip_odometry] + [(n - 1, 0)]
-    pairs += [(k, (k + n // 2) % n) for k in range(0, n, max(1, n // loops))][:loops]
+    pairs += [(k, (k + n // 2) % n) for k in range(0, n, max(1, n // max(loops, 1)))][:loops]
     z = {p: _noisy(truth[p[0]].between(truth[p[1]]), dim, rng, 0.02) for p in pairs}
     if guess == "identity":
         poses = [gtsam.Pose2() if dim == 2 else gtsam.Pose3()] * n
@@ -188,6 +188,28 @@ def test_two_components_are_each_solved_as_alone(tmp_path, dim):
     both, one, two = (solve(read_g2o(p)) for p in paths)
     assert both.components == 2 and both.init == "chordal"
     assert both.error == pytest.approx(one.error + two.error, rel=1e-5)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_many_small_components(tmp_path, dim):
+    # 200 pieces of 3 poses (ids with gaps between pieces) and 50 lone vertices: one anchor each.
+    rng = np.random.default_rng(2)
+    lines = []
+    for piece in range(200):
+        v, e = _ring(dim, rng, n=3, ids=[10 * piece + k for k in range(3)], loops=0, shift=piece)
+        lines += v + e
+    lines += [_vertex(dim, 5000 + k, _truth(1, dim, k)[0]) for k in range(50)]
+    p = tmp_path / "pieces.g2o"
+    p.write_text("\n".join(lines) + "\n")
+    g = read_g2o(p)
+    r = solve(g)
+    assert r.components == 250 and r.init == "chordal"
+    assert r.error <= _plain_lm_error(g) * (1 + 1e-6) + 1e-9
+    # lone vertices stay as in the file, up to one rigid motion (the chordal gauge: row 0 at the identity)
+    def dist(t):
+        return np.linalg.norm(t[-50:] - t[-50], axis=1)
+
+    np.testing.assert_allclose(dist(r.translations), dist(g.translations), atol=1e-9)
 
 
 # ---------------------------------------------------------------- the gtsam failures, pinned down
