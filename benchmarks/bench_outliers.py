@@ -3,7 +3,7 @@
     nice -n 10 .venv/bin/python benchmarks/bench_outliers.py [--graphs intel M3500 city10000]
         [--rates 0.1 0.3 0.5] [--seed 0] [--markdown]
 
-For each graph and rate, graph.g2o.inject_false_loops appends random loops (seeded) until
+For each graph and rate, evaluation.posegraphs.inject_false_loops appends random loops (seeded) until
 that fraction of all loop closures is false; graph.batch.solve(robust=True) runs GNC-TLS with
 the odometry chain as known inliers, after the pre-filter (graph.batch.prefilter: loops with a
 pairwise-consistent neighbour build a reference estimate; loops grossly off it never reach GNC;
@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from graph.batch import BatchConfig, aligned_errors, ate_rmse, solve  # noqa: E402
-from graph.g2o import inject_false_loops, read_g2o  # noqa: E402
+from evaluation.posegraphs import inject_false_loops  # noqa: E402
+from formats.g2o import read_g2o
 from report import print_table  # noqa: E402  (benchmarks/report.py, beside this script)
 
 DATA = ROOT.parent / "shared" / "data" / "posegraphs"

@@ -4,7 +4,7 @@ vs a plain gtsam script run in the same process.
     nice -n 10 .venv/bin/python benchmarks/bench_posegraph.py [names...] [--repeat 5] [--markdown]
 
 Objective: SE-Sync's (Rosen et al., IJRR 2019), re-evaluated on each solution by
-graph.g2o.sesync_objective, with kappa and tau from the diagonal blocks of each information
+evaluation.posegraphs.sesync_objective, with kappa and tau from the diagonal blocks of each information
 matrix as SE-Sync's reader computes them (not from the marginal covariance: on intel, whose
 matrices couple translation and rotation, that gave 49.02 instead of 52.35). zenloc solves
 with weights="sesync" (isotropic weights equal to that objective to second order) from its
@@ -23,7 +23,7 @@ information matrices (LAGO needs diagonal ones: for a file with full matrices th
 rebuilds the factors with their diagonal, as a gtsam user would, in Python: that is why
 zenloc is faster on intel, manhattan, MIT, FR079, kitti_00). Both sides run the same C++
 initialization and LM (same iteration counts); the difference is reading and building the
-factor graph, C++ on gtsam's side, Python + numpy on zenloc's (graph.g2o.read_g2o,
+factor graph, C++ on gtsam's side, Python + numpy on zenloc's (formats.g2o.read_g2o,
 to_factor_graph).
 """
 
@@ -46,7 +46,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from graph.batch import BatchConfig, _lm_params, solve  # noqa: E402
-from graph.g2o import from_values, read_g2o, sesync_objective  # noqa: E402
+from graph.g2o import from_values  # noqa: E402
+from formats.g2o import read_g2o
+from evaluation.posegraphs import sesync_objective
 from report import print_table  # noqa: E402  (benchmarks/report.py, beside this script)
 
 DATA = ROOT.parent / "shared" / "data" / "posegraphs"

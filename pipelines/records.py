@@ -14,7 +14,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from graph.g2o import PoseGraphData, rot2
+from proto.posegraph import PoseGraphData, rot2
 from maps.occupancy import OccupancyConfig, OccupancyGrid, occupancy_grid
 from proto.factors import RelativePoseFactor
 from proto.se2 import compose

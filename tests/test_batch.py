@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 
 from graph.batch import BatchConfig, aligned_errors, ate_rmse, pairwise_support, solve
-from graph.g2o import information_gtsam, inject_false_loops, read_g2o, rot2, sesync_objective
+from graph.g2o import information_gtsam
+from evaluation.posegraphs import inject_false_loops, sesync_objective
+from formats.g2o import read_g2o
+from proto.posegraph import rot2
 
 GTSAM_DATA = os.path.join(os.path.dirname(gtsam.__file__), "Data")
 

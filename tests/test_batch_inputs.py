@@ -20,7 +20,8 @@ import pytest
 from typer.testing import CliRunner
 
 from graph.batch import BatchConfig, SolveError, _gauge, _priors, chordal_initial, solve
-from graph.g2o import read_g2o, to_factor_graph, to_values
+from formats.g2o import read_g2o
+from graph.g2o import to_factor_graph, to_values
 from service.cli import app
 
 GTSAM_DATA = os.path.join(os.path.dirname(gtsam.__file__), "Data")

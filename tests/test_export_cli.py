@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from graph.g2o import read_g2o, yaw
+from formats.g2o import read_g2o
+from proto.posegraph import yaw
 from service.cli import app
 from formats.trajectories import read_kitti, read_tum
 from tests.intel_segment import intel_segment, write_segment_map

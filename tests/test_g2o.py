@@ -1,4 +1,4 @@
-"""graph/g2o.py: reading g2o/TORO files, the gtsam graph built from them, the SE-Sync objective."""
+"""formats/g2o.py (reading g2o/TORO files), graph/g2o.py (the gtsam graph built from them) and evaluation/posegraphs.py (the SE-Sync objective)."""
 
 import os
 from dataclasses import replace
@@ -7,9 +7,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from graph.g2o import (G2oError, PoseGraphData, _unique_rows, from_values, inject_false_loops, odometry_chain,
-                       quat_to_rot, read_g2o, rot2, rot_to_quat, sesync_objective, sesync_weights, to_factor_graph,
-                       to_values)
+from formats.g2o import G2oError, read_g2o
+from proto.posegraph import odometry_chain
+from proto.posegraph import PoseGraphData, _unique_rows, quat_to_rot, rot2, rot_to_quat, sesync_weights
+from graph.g2o import from_values, to_factor_graph, to_values
+from evaluation.posegraphs import inject_false_loops, sesync_objective
 
 GTSAM_DATA = os.path.join(os.path.dirname(gtsam.__file__), "Data")
 

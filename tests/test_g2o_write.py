@@ -8,7 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from graph.batch import BatchConfig, ate_rmse, solve
-from graph.g2o import inject_false_loops, read_g2o, to_factor_graph, to_values, write_g2o
+from evaluation.posegraphs import inject_false_loops
+from formats.g2o import read_g2o, write_g2o
+from graph.g2o import to_factor_graph, to_values
 from service.cli import app
 
 runner = CliRunner()

@@ -154,7 +154,7 @@ def map_export(
     with _handled():
         if not any((png, g2o, tum, kitti)):
             raise BadInput("nothing to export: give --png, --g2o, --tum and/or --kitti")
-        from graph.g2o import write_g2o  # noqa: PLC0415
+        from formats.g2o import write_g2o  # noqa: PLC0415
 
         from pipelines.records import map_posegraph, map_trajectory  # noqa: PLC0415
 

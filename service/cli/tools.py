@@ -78,7 +78,7 @@ def graph_optimize(
     lower error wins, and `init` says which)."""
     with _handled():
         from graph.batch import BatchConfig, SolveError, solve  # noqa: PLC0415
-        from graph.g2o import read_g2o, write_g2o  # noqa: PLC0415
+        from formats.g2o import read_g2o, write_g2o  # noqa: PLC0415
 
         _need_file(source, "pose graph")
         big = source.stat().st_size > 2_000_000
