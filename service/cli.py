@@ -13,7 +13,7 @@
     zenloc plot TRAJ [--reference REF.tum] [--map MAP.png|FILE.zlmap] [--out plot.png]
     zenloc relocalize ROBOT [--x X --y Y --theta T] [--connect EP]
     zenloc convert LOG OUT                        a CARMEN log as a ROS 2 bag (OUT.bag: ROS 1)
-    zenloc register SOURCE TARGET [--zlock] [--max-distance M] [--json FILE]
+    zenloc register SOURCE TARGET [--guess X,Y,T] [--zlock] [--max-distance M] [--json FILE]
     zenloc serve ... [--data-dir DIR | --map FILE]
     zenloc router  [--listen tls/0.0.0.0:7447] [--users FILE] [--tls-cert F --tls-key F]
     zenloc certs   DIR --host NAME [--host ADDR ...]
@@ -24,8 +24,9 @@ ZENLOC_PASSWORD_FILE, ZENLOC_TLS_CA) to log in to a secured router or service.
 Errors end the command with one line on stderr (``zenloc: error: ...``) and an
 exit code from one table (see ``exit_code``):
 
-    0 ok · 1 internal error · 2 bad input or usage · 3 backpressure · 4 not ready ·
-    5 service unavailable (zenoh) · 6 data error (missing/unreadable file) · 130 interrupted
+    0 ok · 1 internal error · 2 bad input or usage · 3 backpressure · 4 not ready or no
+    answer (``zenloc register``: the registration failed its checks) · 5 service unavailable
+    (zenoh) · 6 data error (missing/unreadable file) · 130 interrupted
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from rich.table import Table
 
 from proto.errors import ProtoError
 
-from .errors import BadInput, DataError, ZenlocError, first_problem
+from .errors import BadInput, DataError, NotReady, ZenlocError, first_problem
 
 __all__ = ["app", "exit_code", "CARTOGRAPHER_PUBLISHED", "relations_within"]
 
@@ -801,37 +802,61 @@ def register(
                                  "PointCloud2)"),
     target: str = typer.Argument(..., metavar="TARGET", help="the same kinds"),
     zlock: bool = typer.Option(False, "--zlock", help="robot scans on a flat floor, z up: x, y, yaw only"),
-    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: GICP correspondence "
-                                                 "distance (z-lock: its finest stage)"),
-    guess: str = typer.Option("0,0,0", "--guess", help="x,y,theta (m, rad): the source's pose in the "
-                              "target's frame to start from"),
+    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: the final correspondence "
+                                                 "distance (default: from the point spacing; with --guess: "
+                                                 "GICP's, 0.1; z-lock: its finest stage)"),
+    guess: Optional[str] = typer.Option(None, "--guess", help="x,y,theta (m, rad): refine from this pose of the "
+                                        "source in the target's frame (default: a global search; z-lock: 0,0,0)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the result as JSON"),
 ) -> None:
-    """Register SOURCE onto TARGET; print the transform (source -> target) and its covariance."""
+    """Register SOURCE onto TARGET; print the transform (source -> target), its covariance and
+    how good it is. A result that fails its checks is reported as FAILED with the reason
+    (exit code 4, no answer; --json: success false, transform null)."""
     with _handled():
         from .clouds import load_cloud, register_clouds  # noqa: PLC0415
 
-        try:
-            start = [float(v) for v in guess.split(",")]
-        except ValueError:
-            start = []
-        if len(start) != 3 or not np.isfinite(start).all():
-            raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
+        start = None
+        if guess is not None:
+            try:
+                start = [float(v) for v in guess.split(",")]
+            except ValueError:
+                start = []
+            if len(start) != 3 or not np.isfinite(start).all():
+                raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
         reg = register_clouds(load_cloud(source), load_cloud(target), zlock=zlock, max_distance=max_distance,
                               guess=start)
-        console.print(_matrix_table(f"{reg.method}: {source} in {target}'s frame", reg.transform))
-        console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
-                                    "{:.3g}"))
-        console.print(f"fitness {reg.fitness:.3f}, inlier RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s",
-                      highlight=False)
-        if reg.rejected:
-            err_console.print(f"registration refused ({reg.rejected}): the guess is returned", highlight=False)
+        title = f"{reg.method}: {source} in {target}'s frame"
+        if not reg.success:
+            title = f"FAILED, not an answer ({'the guess' if zlock else 'best candidate'}): {title}"
+        console.print(_matrix_table(title, reg.transform))
+        if reg.success:
+            console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
+                                        "{:.3g}"))
+        console.print(_quality_line(reg), highlight=False)
         if json_out is not None:
-            _write_json(json_out, {"source": source, "target": target, "method": reg.method,
-                                   "transform": reg.transform.tolist(), "covariance": reg.covariance.tolist(),
-                                   "axes": list(reg.axes), "fitness": reg.fitness, "rmse": reg.rmse,
-                                   "covariance_model": reg.covariance_model, "seconds": reg.seconds,
-                                   "rejected": reg.rejected})
+            _write_json(json_out, {"source": source, "target": target, "method": reg.method, "success": reg.success,
+                                   "reason": reg.reason,
+                                   "transform": reg.transform.tolist() if reg.success else None,
+                                   "candidate": reg.transform.tolist(),
+                                   "covariance": reg.covariance.tolist() if reg.success else None,
+                                   "axes": list(reg.axes), "quality": reg.quality, "fitness": reg.fitness,
+                                   "rmse": reg.rmse, "covariance_model": reg.covariance_model,
+                                   "seconds": reg.seconds, "rejected": reg.rejected})
+        if not reg.success:
+            err_console.print(f"zenloc: registration FAILED: {reg.reason}", markup=False, highlight=False,
+                              soft_wrap=True)
+            raise typer.Exit(NotReady.exit_code)
+
+
+def _quality_line(reg) -> str:
+    q = reg.quality
+    if not q:                                       # z-lock
+        return f"fitness {reg.fitness:.3f}, RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s"
+    return (f"overlap {100 * q['overlap_source']:.0f} % of the source, {100 * q['overlap_target']:.0f} % of the "
+            f"target within {q['inlier_distance'] * 1000:.3g} mm (spacing {q['spacing'] * 1000:.3g} mm), "
+            f"sharpness {100 * q['sharpness']:.0f} %, RMSE {q['rmse'] * 1000:.3g} mm, "
+            f"{q['agreement']} of {q['hypotheses']} hypotheses agree, runner-up {100 * q['runner_up']:.0f} %, "
+            f"1-sigma {q['sigma'] * 1000:.3g} mm, {reg.seconds:.2f} s")
 
 
 @app.command("eval")

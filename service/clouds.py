@@ -4,13 +4,12 @@ registration of two of them (``zenloc register``) with frontends/registration3d.
     points = read_cloud("scan.ply")                 # (N, 3) float64
     write_cloud("scan.pcd", points)
     points = load_cloud("run.db3:/points")          # first PointCloud2 of a bag's topic
-    reg = register_clouds(source, target, max_distance=0.01)
+    reg = register_clouds(source, target)          # reg.success, reg.reason, reg.quality
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
@@ -87,50 +86,84 @@ def load_cloud(spec: str | Path) -> np.ndarray:
 
 @dataclass
 class Registration:
-    transform: np.ndarray    # 4x4: maps source points into the target's frame
+    transform: np.ndarray    # 4x4: maps source points into the target's frame; when not success, the best
+                             # candidate (not an answer; z-lock: its guess, as register_zlock returns it)
     covariance: np.ndarray   # 6x6 (rx, ry, rz, x, y, z) or 3x3 (x, y, theta) with --zlock
     axes: tuple[str, ...]
     method: str
-    fitness: float           # share of points with a correspondence
-    rmse: float              # m
+    fitness: float           # the refinement's share of points with a correspondence at its own distance (no
+                             # quality measure: a wrong fit scores 1.000 at a wide distance)
+    rmse: float              # m, the refinement's
     seconds: float
     covariance_model: str    # where the covariance comes from, in a few words
     rejected: str = ""       # z-lock: why its gates refused the fit (the guess is returned)
+    success: bool = True     # False: no answer (reason says why), whatever transform holds
+    reason: str = ""
+    quality: dict = field(default_factory=dict)   # 6-DoF: overlap, sharpness, RMSE, agreement, runner-up, sigma
 
 
-def _six_dof_covariance(source, target, transform, distance: float, rmse: float) -> np.ndarray:
-    """open3d's point-to-point information at the result (left tangent about the target's
-    origin, rotation first), inverted, times rmse^2 / 3 (the residual variance per
-    coordinate): the same model as registration3d's 'open3d' z-lock covariance, optimistic
-    because neighbouring residuals are not independent."""
-    import open3d as o3d  # noqa: PLC0415
+def _guess_matrix(guess) -> np.ndarray:
+    from frontends.registration3d import se2_matrix  # noqa: PLC0415
 
-    pcd = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in (source, target)]
-    info = o3d.pipelines.registration.get_information_matrix_from_point_clouds(pcd[0], pcd[1], distance, transform)
-    return np.linalg.pinv(info) * (rmse ** 2 / 3.0 if math.isfinite(rmse) else 1.0)
+    g = np.asarray(guess, float)
+    if g.shape == (4, 4):
+        return g
+    if g.shape == (3,):
+        return se2_matrix(g)
+    raise BadInput(f"guess must be (x, y, theta) or a 4x4 matrix, got shape {g.shape}")
 
 
 def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = False,
-                    max_distance: Optional[float] = None, guess=(0.0, 0.0, 0.0)) -> Registration:
-    """Pose of ``source`` in ``target``'s frame from ``guess`` (x, y, theta on the floor).
+                    max_distance: Optional[float] = None, guess=None, config=None) -> Registration:
+    """Pose of ``source`` in ``target``'s frame; ``success`` False (and ``reason``) when the
+    result is not trustworthy.
 
-    Default: 6-DoF (register_rigid: voxel surfels, then GICP with correspondences within
-    ``max_distance``, default RigidConfig's). ``zlock``: robot scans on a flat floor, z up
-    (register_zlock: x, y, yaw only; stages at 5, 2.5 and 1 times ``max_distance``)."""
-    from frontends.registration3d import RigidConfig, ZLockConfig, register_rigid, register_zlock, se2_matrix  # noqa: PLC0415,E501
+    6-DoF without ``guess`` (frontends/registration3d.register_global): FPFH + RANSAC / FGR
+    hypotheses and the identity, each refined by point-to-plane ICP at distances derived
+    from the point spacing, the best kept and checked (two-sided overlap within 1.5
+    spacings, contact sharpness, RMSE, the runner-up, how many hypotheses agree, how well
+    the pose is constrained). With ``guess`` (x, y, theta on the floor, or a 4x4):
+    register_rigid from it (voxel surfels, then GICP within ``max_distance``, default
+    RigidConfig's), polished and checked by register_global's last stage. ``max_distance``
+    without a guess: the final ICP distance (m). ``config``: a GlobalConfig.
+
+    ``zlock``: robot scans on a flat floor, z up (register_zlock from ``guess``, default the
+    origin: x, y, yaw only; stages at 5, 2.5 and 1 times ``max_distance``); its own gates
+    decide ``success``."""
+    from frontends.registration3d import (GlobalConfig, RigidConfig, ZLockConfig, register_global,  # noqa: PLC0415
+                                          register_rigid, register_zlock)
 
     if max_distance is not None and not max_distance > 0:
         raise BadInput("--max-distance must be > 0")
-    guess = np.asarray(guess, float)
     if zlock:
+        start = np.zeros(3) if guess is None else np.asarray(guess, float)
+        if start.shape != (3,):
+            raise BadInput(f"--zlock takes its guess as (x, y, theta), got shape {start.shape}")
         cfg = ZLockConfig() if max_distance is None else ZLockConfig(
             max_correspondence_distance=(5 * max_distance, 2.5 * max_distance, max_distance))
-        r = register_zlock(source, target, guess, cfg)
+        r = register_zlock(source, target, start, cfg)
         return Registration(r.transform, r.covariance, ("x", "y", "theta"), "z-lock (x, y, yaw)", r.fitness,
-                            r.rmse, r.seconds, "GICP cost Hessian, calibrated scale", r.reason)
-    cfg = RigidConfig() if max_distance is None else RigidConfig(gicp_distance=max_distance)
-    r = register_rigid(target, source, se2_matrix(guess), cfg)
-    cov = _six_dof_covariance(source, target, r.transform, cfg.gicp_distance, r.gicp_rmse)
-    return Registration(r.transform, cov, ("rx", "ry", "rz", "x", "y", "z"), "6-DoF (surfels + GICP)",
-                        r.gicp_fitness, r.gicp_rmse, r.seconds,
-                        "open3d point-to-point, residuals taken as independent: optimistic")
+                            r.rmse, r.seconds, "GICP cost Hessian, calibrated scale", r.reason,
+                            success=not r.reason, reason=r.reason)
+    gcfg = config or GlobalConfig()
+    for name, cloud in (("source", source), ("target", target)):
+        if len(np.asarray(cloud).reshape(-1, 3)) < 20:
+            raise BadInput(f"the {name} has {len(cloud)} points: too few to register")
+    if guess is None:
+        if max_distance is not None:
+            gcfg = gcfg.model_copy(update={"final_distance": max_distance})
+        r = register_global(source, target, gcfg)
+        method, seconds = "6-DoF (FPFH + RANSAC / FGR hypotheses, point-to-plane ICP)", r.seconds
+    else:
+        rcfg = RigidConfig() if max_distance is None else RigidConfig(gicp_distance=max_distance)
+        rigid = register_rigid(target, source, _guess_matrix(guess), rcfg)
+        r = register_global(source, target, gcfg.model_copy(update={"feature_voxels": (), "identity": False}),
+                            start=rigid.transform)
+        method, seconds = "6-DoF from the guess (surfels + GICP, point-to-plane polish)", rigid.seconds + r.seconds
+    q = r.quality
+    quality = {**q.as_dict(), "agreement": r.agreement, "hypotheses": len(r.hypotheses), "runner_up": r.runner_up,
+               "sigma": r.sigma}
+    model = (f"point-to-plane sandwich over {gcfg.covariance_block:g}-spacing cells x {gcfg.covariance_scale:g} "
+             f"(calibrated on 6 bunny pairs)")
+    return Registration(r.transform, r.covariance, ("rx", "ry", "rz", "x", "y", "z"), method, r.gicp_fitness,
+                        r.gicp_rmse, seconds, model, success=r.success, reason=r.reason, quality=quality)
