@@ -477,9 +477,11 @@ def register_gicp(source: np.ndarray, target: np.ndarray, guess: np.ndarray,
 #   4. each candidate scored at a tight inlier distance (1.5 spacings): the share of either
 #      cloud within it of the other, how sharp the contact is (of the points within
 #      ``region`` inlier distances of the other cloud, the share within one: surfaces that
-#      cross or hover score low), the point-to-plane RMS; the best two-sided overlap wins;
-#   5. gates: overlap, sharpness, RMS, the runner-up (the best distinct candidate's overlap
-#      relative to the best's) and the agreement (how many hypotheses landed on the best).
+#      cross or hover score low), the point-to-plane RMS; the best score (two-sided overlap
+#      x sharpness) wins;
+#   5. gates: overlap, sharpness, RMS, the runner-up (the best distinct candidate's score
+#      relative to the best's), the agreement (how many hypotheses landed on the best) and
+#      how well the pose is held (its covariance as a displacement of the source's points).
 
 
 class GlobalConfig(BaseModel):
@@ -501,7 +503,7 @@ class GlobalConfig(BaseModel):
     ransac_iterations: int = Field(20_000, ge=100)
     ransac_confidence: float = Field(0.999, gt=0, lt=1)
     fgr: bool = Field(True, description="one FGR (fast global registration) run per feature voxel as well")
-    identity: bool = Field(True, description="refine the identity as well (when no start is given)")
+    identity: bool = Field(True, description="refine the identity as well (when no starts are given)")
     coarse_distances: tuple[float, ...] = Field((4.0, 2.0, 1.0), min_length=1,
                                                 description="x the coarse clouds' spacing: GICP correspondence "
                                                             "distances for every hypothesis, coarse to fine")
@@ -516,9 +518,9 @@ class GlobalConfig(BaseModel):
     final_distance: float | None = Field(None, gt=0, description="m: replaces the last refine distance "
                                                                  "(zenloc register --max-distance)")
     candidates: int = Field(4, ge=1, description="groups of refined hypotheses refined again and scored")
-    refine_share: float = Field(0.5, ge=0, le=1, description="groups whose overlap on the coarse clouds is below "
+    refine_share: float = Field(0.5, ge=0, le=1, description="groups whose score on the coarse clouds is below "
                                                              "this share of the best group's are not refined "
-                                                             "again (they count for the runner-up as they are)")
+                                                             "again (nor count for the runner-up)")
     inlier_distance: float = Field(1.5, gt=0, description="x spacing: a point is explained within this of the "
                                                           "other cloud (or noise_factor x the surfaces' "
                                                           "thickness, when that is larger)")
@@ -537,7 +539,7 @@ class GlobalConfig(BaseModel):
                                                    "inliers (uniform in the band: 0.58)")
     min_agreement: int = Field(2, ge=1, description="gate: hypotheses that land on the best (global search "
                                                     "only: a single start agrees with itself)")
-    max_runner_up: float = Field(0.7, gt=0, le=1, description="gate: the best distinct candidate's overlap "
+    max_runner_up: float = Field(0.7, gt=0, le=1, description="gate: the best distinct candidate's score "
                                                              "over the best's")
     covariance_block: float = Field(20.0, gt=0, description="x spacing: cells whose residuals the sandwich "
                                                             "covariance takes as correlated")
@@ -564,8 +566,15 @@ class CloudQuality:
 
     @property
     def overlap(self) -> float:
-        """What candidates are ranked by: the two-sided overlap."""
+        """The two-sided overlap."""
         return 0.5 * (self.overlap_source + self.overlap_target)
+
+    @property
+    def score(self) -> float:
+        """What candidates are ranked by: the two-sided overlap times the sharpness (a
+        surface lying on the other from the wrong side overlaps two thirds as much as the
+        right pose on a synthetic terrain, but at 56 % sharpness, against 95 %)."""
+        return self.overlap * self.sharpness
 
     def as_dict(self) -> dict:
         return {"spacing": self.spacing, "inlier_distance": self.inlier_distance,
@@ -575,10 +584,10 @@ class CloudQuality:
 
 @dataclass
 class Hypothesis:
-    origin: str                 # "ransac 5 seed 0", "fgr 8", "identity", "start"
+    origin: str                 # "ransac 5 seed 0", "fgr 8 flipped", "identity", a given start's name
     start: np.ndarray           # 4x4 before refinement
     refined: np.ndarray         # 4x4 after the coarse refinement
-    overlap: float              # its two-sided overlap on the coarse clouds
+    score: float                # its score (CloudQuality.score) on the coarse clouds
     candidate: int              # the candidate it landed on (index into GlobalResult.candidates), -1: none
 
 
@@ -596,7 +605,7 @@ class GlobalResult:
     reason: str                 # why it failed ("" if it did not)
     quality: CloudQuality       # the best candidate's
     agreement: int              # hypotheses that landed on the best candidate
-    runner_up: float            # the best distinct candidate's overlap over the best's (0: none)
+    runner_up: float            # the best distinct candidate's score over the best's (0: none)
     sigma: float                # m: the pose's largest 1-sigma uncertainty, as an RMS displacement of the source
     hypotheses: list[Hypothesis]
     candidates: list[Candidate]
@@ -839,11 +848,12 @@ def _sandwich_covariance(src: _Level, tgt: _Level, T: np.ndarray, tau: float, bl
 
 
 def register_global(source: np.ndarray, target: np.ndarray, config: GlobalConfig | None = None, *,
-                    start: np.ndarray | None = None) -> GlobalResult:
+                    starts=()) -> GlobalResult:
     """Pose of ``source`` (N, 3) in ``target``'s frame without an initial guess: global
-    hypotheses (FPFH + RANSAC / FGR) and the identity, each refined by GICP, the best kept
-    and gated (``success``, ``reason``). ``start`` (4x4): refined as a hypothesis instead
-    of the identity; with ``feature_voxels=()`` the only one (a local refinement, gated)."""
+    hypotheses (FPFH + RANSAC / FGR) and the identity, each refined by point-to-plane ICP,
+    the best kept and gated (``success``, ``reason``). ``starts``: (name, 4x4) pairs refined
+    as hypotheses instead of the identity; with ``feature_voxels=()`` the only ones (a
+    local refinement, gated but for the agreement)."""
     cfg = config or GlobalConfig()
     t0 = time.perf_counter()
     src, tgt = _prepare_cloud(source, cfg), _prepare_cloud(target, cfg)
@@ -856,12 +866,12 @@ def register_global(source: np.ndarray, target: np.ndarray, config: GlobalConfig
         import open3d as o3d    # its RANSAC warns about few mutual matches: they are expected here
 
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            starts = _global_hypotheses(src, tgt, spacing, cfg)
+            hypotheses = _global_hypotheses(src, tgt, spacing, cfg)
     else:
-        starts = []
-    if start is not None:
-        starts.append(("start", np.asarray(start, float)))
-    elif cfg.identity or not starts:
+        hypotheses = []
+    given = [(name, np.asarray(T, float)) for name, T in starts]
+    starts = hypotheses + given
+    if not given and (cfg.identity or not starts):
         starts.append(("identity", np.eye(4)))
     mean, second = src.work.points.mean(axis=0), src.work.points.T @ src.work.points / len(src.work.points)
 
@@ -874,24 +884,23 @@ def register_global(source: np.ndarray, target: np.ndarray, config: GlobalConfig
     for origin, T0 in starts:
         twin = next((h for h in hyps if dist(h.start, T0) < cfg.same_pose * coarse_spacing), None)
         if twin is not None:
-            hyps.append(Hypothesis(origin, T0, twin.refined, twin.overlap, -1))
+            hyps.append(Hypothesis(origin, T0, twin.refined, twin.score, -1))
             continue
         T, _, _ = _icp(src.coarse, tgt.coarse, T0, coarse, cfg.iterations, cfg.tolerance * coarse_spacing)
-        hyps.append(Hypothesis(origin, T0, T, _quality(src.coarse, tgt.coarse, T, tau_c, cfg.region).overlap, -1))
+        hyps.append(Hypothesis(origin, T0, T, _quality(src.coarse, tgt.coarse, T, tau_c, cfg.region).score, -1))
     # grouped; the best of each group refined on the work clouds, the groups that land together merged
     groups: list[list[int]] = []
-    for i in sorted(range(len(hyps)), key=lambda i: -hyps[i].overlap):
+    for i in sorted(range(len(hyps)), key=lambda i: -hyps[i].score):
         g = next((g for g in groups if dist(hyps[g[0]].refined, hyps[i].refined) < cfg.same_pose * coarse_spacing), None)
         g.append(i) if g is not None else groups.append([i])
     fine = list(cfg.refine_distances[:-1]) + [cfg.final_distance or cfg.refine_distances[-1] * spacing]
     fine = [d * spacing for d in cfg.refine_distances[:-1]] + [fine[-1]]
     cands: list[Candidate] = []
     fits: list[tuple[float, float]] = []
-    top = hyps[groups[0][0]].overlap
-    coarse_runner = 0.0          # the best group left unrefined, on the coarse clouds' scale
+    top = hyps[groups[0][0]].score
     for n, g in enumerate(groups):
-        if n >= cfg.candidates or hyps[g[0]].overlap < cfg.refine_share * top:
-            coarse_runner = max(coarse_runner, hyps[g[0]].overlap / top if top > 0 else 0.0)
+        # the coarse clouds' looser inlier distance flatters wrong poses: only the work clouds' scores compare
+        if n >= cfg.candidates or hyps[g[0]].score < cfg.refine_share * top:
             continue
         T, fit, rmse = _icp(src.work, tgt.work, hyps[g[0]].refined, fine, cfg.refine_iterations,
                             cfg.tolerance * spacing)
@@ -903,11 +912,10 @@ def register_global(source: np.ndarray, target: np.ndarray, config: GlobalConfig
         cands[k].support += len(g)
         for i in g:
             hyps[i].candidate = k
-    best = max(range(len(cands)), key=lambda k: cands[k].quality.overlap)
+    best = max(range(len(cands)), key=lambda k: cands[k].quality.score)
     c = cands[best]
-    others = [o.quality.overlap for k, o in enumerate(cands) if k != best]
-    runner = max(others) / c.quality.overlap if others and c.quality.overlap > 0 else 0.0
-    runner = max(runner, coarse_runner)
+    others = [o.quality.score for k, o in enumerate(cands) if k != best]
+    runner = max(others) / c.quality.score if others and c.quality.score > 0 else 0.0
     cov = cfg.covariance_scale * _sandwich_covariance(src.work, tgt.work, c.transform, tau,
                                                       cfg.covariance_block * spacing)
     sigma = _displacement_sigma(src.work.points @ c.transform[:3, :3].T + c.transform[:3, 3], cov)
@@ -947,7 +955,7 @@ def _global_gate(cfg: GlobalConfig, q: CloudQuality, agreement: int, runner: flo
     if not np.isfinite(q.rmse) or q.rmse > cfg.max_rmse * q.inlier_distance:
         return f"residuals too wide: RMSE {q.rmse * 1000:.3g} mm > {cfg.max_rmse * mm:.3g} mm"
     if runner > cfg.max_runner_up:
-        return f"two distinct solutions score alike (the runner-up's overlap is {100 * runner:.0f} % of the best's)"
+        return f"two distinct solutions score alike (the runner-up scores {100 * runner:.0f} % of the best)"
     if global_search and agreement < cfg.min_agreement:
         return f"hypotheses disagree: {agreement} of {n} land on the best (< {cfg.min_agreement})"
     if not np.all(np.isfinite(cov)):

@@ -124,7 +124,8 @@ def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = Fal
     spacings, contact sharpness, RMSE, the runner-up, how many hypotheses agree, how well
     the pose is constrained). With ``guess`` (x, y, theta on the floor, or a 4x4):
     register_rigid from it (voxel surfels, then GICP within ``max_distance``, default
-    RigidConfig's), polished and checked by register_global's last stage. ``max_distance``
+    RigidConfig's); its result and the guess itself refined by register_global's ICP, the
+    better kept and checked (no agreement check: there is no independent hypothesis). ``max_distance``
     without a guess: the final ICP distance (m). ``config``: a GlobalConfig.
 
     ``zlock``: robot scans on a flat floor, z up (register_zlock from ``guess``, default the
@@ -156,10 +157,14 @@ def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = Fal
         method, seconds = "6-DoF (FPFH + RANSAC / FGR hypotheses, point-to-plane ICP)", r.seconds
     else:
         rcfg = RigidConfig() if max_distance is None else RigidConfig(gicp_distance=max_distance)
-        rigid = register_rigid(target, source, _guess_matrix(guess), rcfg)
-        r = register_global(source, target, gcfg.model_copy(update={"feature_voxels": (), "identity": False}),
-                            start=rigid.transform)
-        method, seconds = "6-DoF from the guess (surfels + GICP, point-to-plane polish)", rigid.seconds + r.seconds
+        start = _guess_matrix(guess)
+        rigid = register_rigid(target, source, start, rcfg)
+        # both refined by register_global's ICP (distances from the spacing) and checked: the
+        # surfels + GICP result, and the guess itself (GICP within 0.1 m can leave a good
+        # guess on a small object: bun090 -> bun000 from the turntable angle)
+        r = register_global(source, target, gcfg.model_copy(update={"feature_voxels": ()}),
+                            starts=[("surfels + GICP", rigid.transform), ("guess", start)])
+        method, seconds = "6-DoF from the guess (surfels + GICP, point-to-plane ICP)", rigid.seconds + r.seconds
     q = r.quality
     quality = {**q.as_dict(), "agreement": r.agreement, "hypotheses": len(r.hypotheses), "runner_up": r.runner_up,
                "sigma": r.sigma}
