@@ -1,6 +1,7 @@
 """Z-locked registration of turntable scans (issue 6) and 6-DoF GICP on the Stanford bunny.
 
     .venv/bin/python benchmarks/bench_registration.py [--markdown] [--pairs 30] [--rendered 20]
+    .venv/bin/python benchmarks/bench_registration.py --only register [--turns 2] [--crops 1] [--markdown]
 
 Sections (one table each):
   rooms     synthetic rooms of tests/test_registration_zlock.py (slab ray casting, 1 cm range
@@ -18,7 +19,14 @@ Sections (one table each):
             squash factor), 320 turntable steps, within 3 m, cleaned.
   bunny     bun045 / bun090 onto bun000 / bun045 against bun.conf, from identity, from the
             turntable angle of the file names (centroids matched), and from FPFH + RANSAC.
-Times are wall clock on a shared 2-core machine.
+  register  what ``zenloc register A B`` does (service/clouds.register_clouds, no guess): every
+            ordered pair of bun000 / bun045 / bun090 from the identity, each also with the
+            source turned and moved at random (--turns per pair), against bun.conf: error,
+            success or the reason, the quality numbers, wall and CPU time. Then cases that
+            must come out FAILED or right: 50 mm crops of one scan against another (--crops
+            per pair, turned at random; a crop covers a small part of the target), a sphere,
+            a far-shifted half, a plane. "wrong + ok" counts wrong answers reported as good.
+Times are wall clock (and process CPU) on a shared 2-core machine.
 """
 
 from __future__ import annotations
@@ -168,12 +176,121 @@ def _bunny_rows() -> list[list[str]]:
     return rows
 
 
+REGISTER_OK = (0.002, 0.5)      # m, deg: the target (tests/test_registration_zlock.py's bunny tolerances)
+
+
+def _register_row(label: str, start: str, source, target, truth) -> tuple[list[str], bool, bool, float, float]:
+    """One register_clouds run from the identity: (row, right, success, NEES or nan, wall s)."""
+    from service.clouds import register_clouds
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    reg = register_clouds(source, target)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    q = reg.quality
+    nees, value = "-", float("nan")
+    if truth is None:
+        err, right = "(no true pose)", False
+    else:
+        dt, dr = pose_difference(truth, reg.transform)
+        err, right = f"{dt * 1000:.2f} mm, {dr:.2f} deg", dt <= REGISTER_OK[0] and dr <= REGISTER_OK[1]
+        if reg.success:
+            value = _nees6(reg.transform, truth, reg.covariance)
+            nees = f"{value:.1f}"
+    verdict = ("right" if right else "wrong") + (" + ok" if reg.success else " + FAILED")
+    row = [label, start, err, verdict, reg.reason or "-",
+           f"{100 * q['overlap_source']:.0f} / {100 * q['overlap_target']:.0f} %", f"{100 * q['sharpness']:.0f} %",
+           f"{q['rmse'] / q['spacing']:.2f}", f"{q['agreement']}/{q['hypotheses']}", f"{100 * q['runner_up']:.0f} %",
+           f"{q['sigma'] * 1000:.3f} mm", nees, f"{wall:.1f} s ({cpu:.1f} s CPU)"]
+    return row, right, reg.success, value, wall
+
+
+def _nees6(estimate: np.ndarray, truth: np.ndarray, cov: np.ndarray) -> float:
+    """The error exp(xi) = estimate truth^-1 (left tangent about the target's origin, rotation
+    first: the covariance's frame) squared in the covariance; 6 is consistent."""
+    from scipy.spatial.transform import Rotation
+
+    d = estimate @ np.linalg.inv(truth)
+    xi = np.concatenate([Rotation.from_matrix(d[:3, :3]).as_rotvec(), d[:3, 3]])
+    return float(xi @ np.linalg.solve(cov, xi))
+
+
+def _random_turn(rng) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = rng.uniform(-0.2, 0.2, 3)
+    return T
+
+
+def _register_rows(turns: int, crops: int, seed: int = 0) -> tuple[list[list[str]], list[list[str]], str]:
+    conf = read_conf(DATA / "bun.conf")
+    clouds = {name: read_bunny(DATA / name) for name in conf}
+    rng = np.random.default_rng(seed)
+    names = sorted(clouds)
+    pairs, hard = [], []
+    counts = {"right + ok": 0, "right + FAILED": 0, "wrong + ok": 0, "wrong + FAILED": 0}
+    nees, walls = [], []
+    for src in names:
+        for tgt in names:
+            if src == tgt:
+                continue
+            truth = np.linalg.inv(conf[tgt]) @ conf[src]
+            label = f"{src[:6]} -> {tgt[:6]}"
+            runs = [("identity", clouds[src], truth)]
+            for k in range(turns):
+                T = _random_turn(rng)
+                runs.append((f"turned {k + 1}", clouds[src] @ T[:3, :3].T + T[:3, 3], truth @ np.linalg.inv(T)))
+            for start, source, tr in runs:
+                row, right, ok, n, wall = _register_row(label, start, source, clouds[tgt], tr)
+                pairs.append(row)
+                nees.append(n)
+                walls.append(wall)
+                counts[("right" if right else "wrong") + (" + ok" if ok else " + FAILED")] += 1
+            for k in range(crops):
+                p = clouds[src]
+                crop = p[np.linalg.norm(p - p[rng.integers(len(p))], axis=1) < 0.05]
+                T = _random_turn(rng)
+                row, right, ok, _, _ = _register_row(label, f"50 mm crop {k + 1} ({len(crop)} pts), turned",
+                                               crop @ T[:3, :3].T + T[:3, 3], clouds[tgt], truth @ np.linalg.inv(T))
+                hard.append(row)
+                counts[("right" if right else "wrong") + (" + ok" if ok else " + FAILED")] += 1
+    bun = clouds["bun000.ply"]
+    v = rng.normal(size=(30_000, 3))
+    sphere = bun.mean(axis=0) + 0.06 * v / np.linalg.norm(v, axis=1, keepdims=True)
+    left = bun[:, 0] < np.median(bun[:, 0])
+    plane = np.c_[rng.uniform(-0.05, 0.05, (20_000, 2)), np.zeros(20_000)]
+    for label, source, target in (("sphere -> bun000", sphere, bun), ("bun000 -> sphere", bun, sphere),
+                                  ("bun000 left half -> right half + 0.5 m", bun[left], bun[~left] + [0.5, 0, 0]),
+                                  ("plane -> bun000", plane, bun)):
+        row, right, ok, _, _ = _register_row(label, "identity", source, target, None)
+        hard.append(row)
+        counts["wrong + ok" if ok else "wrong + FAILED"] += 1
+    summary = (", ".join(f"{k}: {v}" for k, v in counts.items()) + f"; whole-scan pairs: mean NEES "
+               f"{np.nanmean(nees):.1f} (6 is consistent), wall time median {np.median(walls):.1f} s, max "
+               f"{np.max(walls):.1f} s")
+    return pairs, hard, summary
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--pairs", type=int, default=30, help="synthetic room pairs (and tilted-table pairs)")
     ap.add_argument("--rendered", type=int, default=20, help="rendered flat pairs (0: skip)")
+    ap.add_argument("--only", choices=["register"], help="just this section")
+    ap.add_argument("--turns", type=int, default=2, help="register: randomly turned sources per pair")
+    ap.add_argument("--crops", type=int, default=1, help="register: 50 mm crops per pair")
     args = ap.parse_args()
+    if args.only == "register":
+        head = ["pair", "start", "error vs bun.conf", "verdict", "reason", "overlap source / target",
+                "sharpness", "RMSE / spacing", "agreement", "runner-up", "1-sigma", "NEES", "time"]
+        pairs, hard, summary = _register_rows(args.turns, args.crops)
+        print_table(head, pairs, args.markdown)
+        print()
+        print_table(head, hard, args.markdown)
+        print()
+        print(summary)
+        return
     head = ["scans", "method", "pairs", "position median / p90", "heading median / p90", "time (median)",
             "fallbacks", "NEES mean"]
     seeds = range(200, 200 + args.pairs)
