@@ -4,6 +4,9 @@ The surfel match (frontends/ct_match.py with one trajectory sample per cloud) is
 has a wide basin (coarse-to-fine voxels) but is only as precise as 0.3 m voxel
 statistics allow where the scene is not made of planes (trees, clutter: the nodding-laser
 scans). Open3D's generalized ICP on the points then finishes from it.
+
+register_global (the end of this file) needs no guess: FPFH + RANSAC / FGR hypotheses,
+point-to-plane ICP, and a verdict (success, reason) from checks a wrong pose fails.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ from .factors import RelativePoseFactor
 from .se2 import adjoint, between, compose, inverse, tangent_to_world, wrap
 
 __all__ = ["RigidConfig", "RigidResult", "register_rigid", "point_to_plane_rms", "register_gicp",
-           "GlobalConfig", "GlobalResult", "CloudQuality", "Hypothesis", "Candidate", "register_global", "point_spacing",
+           "GlobalConfig", "GlobalResult", "CloudQuality", "Hypothesis", "Candidate", "register_global",
+           "point_spacing",
            "OdometryNoise", "ZLockConfig", "ZLockResult", "register_zlock", "project_se2", "se2_matrix",
            "odometry_covariance_se2"]
 
@@ -466,14 +470,17 @@ def register_gicp(source: np.ndarray, target: np.ndarray, guess: np.ndarray,
 # object's size.
 #
 #   1. both clouds thinned to ``work_points`` (voxel grid) and to ``coarse_points``;
-#      normals oriented away from the cloud's centroid: FPFH is not invariant to a normal's
-#      sign, and with open3d's unoriented normals 1-2 % of bun000 -> bun090's feature
-#      matches were right (RANSAC found it in 3 of 24 runs), with oriented ones 10-13 %;
-#   2. FPFH at each of ``feature_voxels`` (x spacing), RANSAC (``ransac_seeds`` runs) and
-#      FGR on them: one hypothesis per run, plus the identity (or the given start);
-#   3. every hypothesis refined by GICP on the coarse clouds, the results grouped (poses
-#      within ``same_pose``), the best of each group (up to ``candidates``) refined again
-#      on the work clouds;
+#      normals with consistent signs (_orient_normals): FPFH is not invariant to a normal's
+#      sign, and with open3d's unoriented normals 1-2 % of bun000 -> bun090's nearest
+#      feature matches were right (open3d's RANSAC found the pose in 3 of 24 runs), with
+#      oriented ones 10-13 % (24 of 24);
+#   2. FPFH at each of ``feature_voxels`` (x spacing); RANSAC (``ransac_seeds`` runs) and
+#      FGR on them, for the source's features as they are and as they would be with every
+#      normal negated (the viewer on the other side: _flipped, no recomputation): one
+#      hypothesis per run, plus the identity (or the given starts);
+#   3. every hypothesis refined by point-to-plane ICP on the coarse clouds, the results
+#      grouped (poses within ``same_pose``), the best of each group (up to ``candidates``)
+#      refined again on the work clouds;
 #   4. each candidate scored at a tight inlier distance (1.5 spacings): the share of either
 #      cloud within it of the other, how sharp the contact is (of the points within
 #      ``region`` inlier distances of the other cloud, the share within one: surfaces that
@@ -505,10 +512,10 @@ class GlobalConfig(BaseModel):
     fgr: bool = Field(True, description="one FGR (fast global registration) run per feature voxel as well")
     identity: bool = Field(True, description="refine the identity as well (when no starts are given)")
     coarse_distances: tuple[float, ...] = Field((4.0, 2.0, 1.0), min_length=1,
-                                                description="x the coarse clouds' spacing: GICP correspondence "
+                                                description="x the coarse clouds' spacing: ICP correspondence "
                                                             "distances for every hypothesis, coarse to fine")
     refine_distances: tuple[float, ...] = Field((4.0, 2.0), min_length=1,
-                                                description="x spacing: GICP distances of a candidate on the work "
+                                                description="x spacing: ICP distances of a candidate on the work "
                                                             "clouds")
     iterations: int = Field(30, ge=1, description="ICP iterations per coarse distance at most")
     refine_iterations: int = Field(10, ge=1, description="ICP iterations per refine distance at most (a candidate "
@@ -610,16 +617,16 @@ class GlobalResult:
     hypotheses: list[Hypothesis]
     candidates: list[Candidate]
     covariance: np.ndarray      # 6x6 (rx, ry, rz, x, y, z), left tangent about the target's origin
-    gicp_fitness: float         # the final GICP's share of source points with a correspondence
-    gicp_rmse: float            # m
+    icp_fitness: float          # the final ICP's share of source points with a correspondence (at its distance)
+    icp_rmse: float             # m, its point-to-plane RMS
     seconds: float
 
 
 @dataclass
 class _Level:
     points: np.ndarray
-    normals: np.ndarray         # oriented away from the full cloud's centroid
-    pcd: object                 # open3d cloud with those normals (GICP builds its covariances from them)
+    normals: np.ndarray         # with consistent signs (_orient_normals)
+    pcd: object                 # open3d cloud with those normals
     tree: object                # cKDTree of points
     spacing: float              # m, median nearest-neighbour distance
 
@@ -891,10 +898,12 @@ def register_global(source: np.ndarray, target: np.ndarray, config: GlobalConfig
     # grouped; the best of each group refined on the work clouds, the groups that land together merged
     groups: list[list[int]] = []
     for i in sorted(range(len(hyps)), key=lambda i: -hyps[i].score):
-        g = next((g for g in groups if dist(hyps[g[0]].refined, hyps[i].refined) < cfg.same_pose * coarse_spacing), None)
+        same = cfg.same_pose * coarse_spacing
+        g = next((g for g in groups if dist(hyps[g[0]].refined, hyps[i].refined) < same), None)
         g.append(i) if g is not None else groups.append([i])
-    fine = list(cfg.refine_distances[:-1]) + [cfg.final_distance or cfg.refine_distances[-1] * spacing]
-    fine = [d * spacing for d in cfg.refine_distances[:-1]] + [fine[-1]]
+    fine = [k * spacing for k in cfg.refine_distances]
+    if cfg.final_distance is not None:
+        fine[-1] = cfg.final_distance
     cands: list[Candidate] = []
     fits: list[tuple[float, float]] = []
     top = hyps[groups[0][0]].score
@@ -948,7 +957,8 @@ def _global_gate(cfg: GlobalConfig, q: CloudQuality, agreement: int, runner: flo
     over = min(q.overlap_source, q.overlap_target) if global_search else max(q.overlap_source, q.overlap_target)
     if over < cfg.min_overlap:
         which = ("source" if q.overlap_source <= q.overlap_target else "target") if global_search else "clouds"
-        return f"low overlap: {100 * over:.0f} % of the {which} within {mm:.3g} mm of the other (< {100 * cfg.min_overlap:.0f} %)"
+        return (f"low overlap: {100 * over:.0f} % of the {which} within {mm:.3g} mm of the other "
+                f"(< {100 * cfg.min_overlap:.0f} %)")
     if q.sharpness < cfg.min_sharpness:
         return (f"loose contact: {100 * q.sharpness:.0f} % of the points near the other cloud are within "
                 f"{mm:.3g} mm (< {100 * cfg.min_sharpness:.0f} %)")

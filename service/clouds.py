@@ -170,5 +170,5 @@ def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = Fal
                "sigma": r.sigma}
     model = (f"point-to-plane sandwich over {gcfg.covariance_block:g}-spacing cells x {gcfg.covariance_scale:g} "
              f"(calibrated on 6 bunny pairs)")
-    return Registration(r.transform, r.covariance, ("rx", "ry", "rz", "x", "y", "z"), method, r.gicp_fitness,
-                        r.gicp_rmse, seconds, model, success=r.success, reason=r.reason, quality=quality)
+    return Registration(r.transform, r.covariance, ("rx", "ry", "rz", "x", "y", "z"), method, r.icp_fitness,
+                        r.icp_rmse, seconds, model, success=r.success, reason=r.reason, quality=quality)
