@@ -26,6 +26,9 @@ Sections (one table each):
             must come out FAILED or right: 50 mm crops of one scan against another (--crops
             per pair, turned at random; a crop covers a small part of the target), a sphere,
             a far-shifted half, a plane. "wrong + ok" counts wrong answers reported as good.
+            Last, the gates' margin: point-to-plane ICP (register_global's two stages) from
+            --minima random starts per pair (random rotation, centroids matched within 2 cm),
+            the wrong minima's best sharpness and overlap against the right ones' worst.
 Times are wall clock (and process CPU) on a shared 2-core machine.
 """
 
@@ -272,6 +275,45 @@ def _register_rows(turns: int, crops: int, seed: int = 0) -> tuple[list[list[str
     return pairs, hard, summary
 
 
+def _minima_rows(starts: int, seed: int = 5) -> list[list[str]]:
+    from scipy.spatial.transform import Rotation
+
+    import frontends.registration3d as r3
+
+    cfg = r3.GlobalConfig()
+    conf = read_conf(DATA / "bun.conf")
+    prepared = {name: r3._prepare_cloud(read_bunny(DATA / name), cfg) for name in conf}
+    rng = np.random.default_rng(seed)
+    rows = []
+    for src in sorted(prepared):
+        for tgt in sorted(prepared):
+            if src == tgt:
+                continue
+            a, b = prepared[src], prepared[tgt]
+            sp, sc = max(a.work.spacing, b.work.spacing), max(a.coarse.spacing, b.coarse.spacing)
+            truth = np.linalg.inv(conf[tgt]) @ conf[src]
+            right, wrong = [], []
+            for _ in range(starts):
+                T = np.eye(4)
+                T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+                T[:3, 3] = b.work.points.mean(0) - T[:3, :3] @ a.work.points.mean(0) + rng.normal(0, 0.02, 3)
+                T, _, _ = r3._icp(a.coarse, b.coarse, T, [k * sc for k in cfg.coarse_distances], cfg.iterations,
+                                  cfg.tolerance * sc)
+                T, _, _ = r3._icp(a.work, b.work, T, [k * sp for k in cfg.refine_distances], cfg.refine_iterations,
+                                  cfg.tolerance * sp)
+                q = r3._quality(a.work, b.work, T, cfg.inlier_distance * sp, cfg.region)
+                dt, dr = pose_difference(truth, T)
+                ok = dt <= REGISTER_OK[0] and dr <= REGISTER_OK[1]
+                (right if ok else wrong).append((q.sharpness, min(q.overlap_source, q.overlap_target)))
+            w, r = np.array(wrong).reshape(-1, 2), np.array(right).reshape(-1, 2)
+            rows.append([f"{src[:6]} -> {tgt[:6]}", str(starts), str(len(r)), str(len(w)),
+                         f"{100 * w[:, 0].max():.0f} %" if len(w) else "-",
+                         f"{100 * w[:, 1].max():.0f} %" if len(w) else "-",
+                         f"{100 * r[:, 0].min():.0f} %" if len(r) else "-",
+                         f"{100 * r[:, 1].min():.0f} %" if len(r) else "-"])
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--markdown", action="store_true")
@@ -280,6 +322,7 @@ def main() -> None:
     ap.add_argument("--only", choices=["register"], help="just this section")
     ap.add_argument("--turns", type=int, default=2, help="register: randomly turned sources per pair")
     ap.add_argument("--crops", type=int, default=1, help="register: 50 mm crops per pair")
+    ap.add_argument("--minima", type=int, default=30, help="register: random ICP starts per pair (0: skip)")
     args = ap.parse_args()
     if args.only == "register":
         head = ["pair", "start", "error vs bun.conf", "verdict", "reason", "overlap source / target",
@@ -290,6 +333,11 @@ def main() -> None:
         print_table(head, hard, args.markdown)
         print()
         print(summary)
+        if args.minima:
+            print()
+            print_table(["pair", "starts", "right", "wrong", "wrong: best sharpness", "wrong: best overlap (min of "
+                         "both)", "right: worst sharpness", "right: worst overlap"], _minima_rows(args.minima),
+                        args.markdown)
         return
     head = ["scans", "method", "pairs", "position median / p90", "heading median / p90", "time (median)",
             "fallbacks", "NEES mean"]
