@@ -227,3 +227,20 @@ def test_register_clouds_input_checks():
     with pytest.raises(BadInput, match="max-distance"):
         register_clouds(pts, pts, max_distance=0.0)
     assert GlobalConfig().inlier_distance == 1.5
+
+
+def test_a_refused_zlock_registration_exits_4(tmp_path):
+    """--zlock keeps its own gates; a refusal (a room scan against a bare floor) is now a
+    FAILED result like any other: exit 4, success false, the gate's reason."""
+    from tests.test_registration_zlock import room_pair
+
+    source = room_pair(200)[0]
+    floor = np.c_[np.random.default_rng(0).uniform(-3, 3, (20_000, 2)), np.zeros(20_000)]
+    write_cloud(tmp_path / "room.pcd", source)
+    write_cloud(tmp_path / "floor.pcd", floor)
+    out = tmp_path / "reg.json"
+    res = invoke("register", tmp_path / "room.pcd", tmp_path / "floor.pcd", "--zlock", "--json", out)
+    assert res.exit_code == 4, res.output
+    reg = json.loads(out.read_text())
+    assert reg["success"] is False and reg["rejected"] and reg["reason"] == reg["rejected"]
+    assert reg["transform"] is None and np.allclose(reg["candidate"], np.eye(4))   # the guess, as before
