@@ -839,13 +839,19 @@ def register(
                                    "transform": reg.transform.tolist() if reg.success else None,
                                    "candidate": reg.transform.tolist(),
                                    "covariance": reg.covariance.tolist() if reg.success else None,
-                                   "axes": list(reg.axes), "quality": reg.quality, "fitness": reg.fitness,
-                                   "rmse": reg.rmse, "covariance_model": reg.covariance_model,
+                                   "axes": list(reg.axes), "quality": {k: _finite(v) for k, v in reg.quality.items()},
+                                   "fitness": _finite(reg.fitness), "rmse": _finite(reg.rmse),
+                                   "covariance_model": reg.covariance_model,
                                    "seconds": reg.seconds, "rejected": reg.rejected})
         if not reg.success:
             err_console.print(f"zenloc: registration FAILED: {reg.reason}", markup=False, highlight=False,
                               soft_wrap=True)
             raise typer.Exit(NotReady.exit_code)
+
+
+def _finite(v):
+    """JSON has no NaN or infinity: null (a failed fit may have no RMSE, a singular one no sigma)."""
+    return None if isinstance(v, float) and not np.isfinite(v) else v
 
 
 def _quality_line(reg) -> str:
