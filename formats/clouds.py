@@ -4,21 +4,18 @@ registration of two of them (``zenloc register``) with frontends/registration3d.
     points = read_cloud("scan.ply")                 # (N, 3) float64
     write_cloud("scan.pcd", points)
     points = load_cloud("run.db3:/points")          # first PointCloud2 of a bag's topic
-    reg = register_clouds(source, target, max_distance=0.01)
+    reg = register_clouds(source, target)          # reg.success, reg.reason, reg.quality
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from proto.errors import BadInput, DataError
 
-__all__ = ["CLOUD_SUFFIXES", "read_cloud", "write_cloud", "load_cloud", "Registration", "register_clouds"]
+__all__ = ["CLOUD_SUFFIXES", "read_cloud", "write_cloud", "load_cloud", "ply_bytes"]
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
 
@@ -83,57 +80,6 @@ def load_cloud(spec: str | Path) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- registration
-
-
-@dataclass
-class Registration:
-    transform: np.ndarray    # 4x4: maps source points into the target's frame
-    covariance: np.ndarray   # 6x6 (rx, ry, rz, x, y, z) or 3x3 (x, y, theta) with --zlock
-    axes: tuple[str, ...]
-    method: str
-    fitness: float           # share of points with a correspondence
-    rmse: float              # m
-    seconds: float
-    covariance_model: str    # where the covariance comes from, in a few words
-    rejected: str = ""       # z-lock: why its gates refused the fit (the guess is returned)
-
-
-def _six_dof_covariance(source, target, transform, distance: float, rmse: float) -> np.ndarray:
-    """open3d's point-to-point information at the result (left tangent about the target's
-    origin, rotation first), inverted, times rmse^2 / 3 (the residual variance per
-    coordinate): the same model as registration3d's 'open3d' z-lock covariance, optimistic
-    because neighbouring residuals are not independent."""
-    import open3d as o3d  # noqa: PLC0415
-
-    pcd = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in (source, target)]
-    info = o3d.pipelines.registration.get_information_matrix_from_point_clouds(pcd[0], pcd[1], distance, transform)
-    return np.linalg.pinv(info) * (rmse ** 2 / 3.0 if math.isfinite(rmse) else 1.0)
-
-
-def register_clouds(source: np.ndarray, target: np.ndarray, *, zlock: bool = False,
-                    max_distance: Optional[float] = None, guess=(0.0, 0.0, 0.0)) -> Registration:
-    """Pose of ``source`` in ``target``'s frame from ``guess`` (x, y, theta on the floor).
-
-    Default: 6-DoF (register_rigid: voxel surfels, then GICP with correspondences within
-    ``max_distance``, default RigidConfig's). ``zlock``: robot scans on a flat floor, z up
-    (register_zlock: x, y, yaw only; stages at 5, 2.5 and 1 times ``max_distance``)."""
-    from frontends.registration3d import RigidConfig, ZLockConfig, register_rigid, register_zlock, se2_matrix  # noqa: PLC0415,E501
-
-    if max_distance is not None and not max_distance > 0:
-        raise BadInput("--max-distance must be > 0")
-    guess = np.asarray(guess, float)
-    if zlock:
-        cfg = ZLockConfig() if max_distance is None else ZLockConfig(
-            max_correspondence_distance=(5 * max_distance, 2.5 * max_distance, max_distance))
-        r = register_zlock(source, target, guess, cfg)
-        return Registration(r.transform, r.covariance, ("x", "y", "theta"), "z-lock (x, y, yaw)", r.fitness,
-                            r.rmse, r.seconds, "GICP cost Hessian, calibrated scale", r.reason)
-    cfg = RigidConfig() if max_distance is None else RigidConfig(gicp_distance=max_distance)
-    r = register_rigid(target, source, se2_matrix(guess), cfg)
-    cov = _six_dof_covariance(source, target, r.transform, cfg.gicp_distance, r.gicp_rmse)
-    return Registration(r.transform, cov, ("rx", "ry", "rz", "x", "y", "z"), "6-DoF (surfels + GICP)",
-                        r.gicp_fitness, r.gicp_rmse, r.seconds,
-                        "open3d point-to-point, residuals taken as independent: optimistic")
 
 
 def ply_bytes(points: np.ndarray) -> bytes:

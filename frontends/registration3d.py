@@ -4,6 +4,9 @@ The surfel match (frontends/ct_match.py with one trajectory sample per cloud) is
 has a wide basin (coarse-to-fine voxels) but is only as precise as 0.3 m voxel
 statistics allow where the scene is not made of planes (trees, clutter: the nodding-laser
 scans). Open3D's generalized ICP on the points then finishes from it.
+
+register_global (the end of this file) needs no guess: FPFH + RANSAC / FGR hypotheses,
+point-to-plane ICP, and a verdict (success, reason) from checks a wrong pose fails.
 """
 
 from __future__ import annotations

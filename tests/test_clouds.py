@@ -1,4 +1,4 @@
-"""PLY / PCD clouds (service/clouds.py) and ``zenloc register`` on the real bunny scans and a
+"""PLY / PCD clouds (formats/clouds.py) and ``zenloc register`` on the real bunny scans and a
 synthetic room pair."""
 
 from __future__ import annotations

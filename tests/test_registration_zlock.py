@@ -13,7 +13,7 @@ import pytest
 
 from frontends.cloud_clean import floor_snap, remove_outliers, voxel_down
 from frontends.registration3d import (OdometryNoise, ZLockConfig, odometry_covariance_se2, project_se2,
-                                      register_gicp, register_zlock, se2_matrix)
+    register_gicp, register_zlock, se2_matrix)
 from proto.se2 import between, compose, inverse, tangent_error, wrap
 from tests.sim3d import Scene, cast
 

@@ -4,8 +4,9 @@ file loading, progress bars, and the connection options (``Conn``).
 Errors end a command with one line on stderr (``zenloc: error: ...``) and an exit code from
 one table (``exit_code``; every zenloc error class carries its own, proto/errors.py):
 
-    0 ok · 1 internal error · 2 bad input or usage · 3 backpressure · 4 not ready ·
-    5 service unavailable (zenoh) · 6 data error (missing/unreadable file) · 130 interrupted
+    0 ok · 1 internal error · 2 bad input or usage · 3 backpressure · 4 not ready or no
+    answer (``zenloc register``: the registration failed its checks) · 5 service unavailable
+    (zenoh) · 6 data error (missing/unreadable file) · 130 interrupted
 """
 
 from __future__ import annotations

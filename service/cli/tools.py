@@ -9,7 +9,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from proto.errors import BadInput, DataError
+from proto.errors import BadInput, DataError, NotReady
 from service.cli.common import (TRAJECTORY_FORMAT_HELP, app, console, err_console, graph_app, _handled, _need_file,
                                 _progress, _read_trajectory, _write_json)
 from service.cli.maps import _occupancy, _read_map
@@ -32,37 +32,68 @@ def register(
                                  "PointCloud2)"),
     target: str = typer.Argument(..., metavar="TARGET", help="the same kinds"),
     zlock: bool = typer.Option(False, "--zlock", help="robot scans on a flat floor, z up: x, y, yaw only"),
-    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: GICP correspondence "
-                                                 "distance (z-lock: its finest stage)"),
-    guess: str = typer.Option("0,0,0", "--guess", help="x,y,theta (m, rad): the source's pose in the "
-                              "target's frame to start from"),
+    max_distance: Optional[float] = typer.Option(None, "--max-distance", help="m: the final correspondence "
+                                                 "distance (default: from the point spacing; with --guess: "
+                                                 "GICP's, 0.1; z-lock: its finest stage)"),
+    guess: Optional[str] = typer.Option(None, "--guess", help="x,y,theta (m, rad): refine from this pose of the "
+                                        "source in the target's frame (default: a global search; z-lock: 0,0,0)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the result as JSON"),
 ) -> None:
-    """Register SOURCE onto TARGET; print the transform (source -> target) and its covariance."""
+    """Register SOURCE onto TARGET; print the transform (source -> target), its covariance and
+    how good it is. A result that fails its checks is reported as FAILED with the reason
+    (exit code 4, no answer; --json: success false, transform null)."""
     with _handled():
-        from formats.clouds import load_cloud, register_clouds  # noqa: PLC0415
+        from formats.clouds import load_cloud  # noqa: PLC0415
+        from frontends.cloud_registration import register_clouds  # noqa: PLC0415
 
-        try:
-            start = [float(v) for v in guess.split(",")]
-        except ValueError:
-            start = []
-        if len(start) != 3 or not np.isfinite(start).all():
-            raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
+        start = None
+        if guess is not None:
+            try:
+                start = [float(v) for v in guess.split(",")]
+            except ValueError:
+                start = []
+            if len(start) != 3 or not np.isfinite(start).all():
+                raise BadInput(f"--guess must be x,y,theta, got {guess!r}")
         reg = register_clouds(load_cloud(source), load_cloud(target), zlock=zlock, max_distance=max_distance,
                               guess=start)
-        console.print(_matrix_table(f"{reg.method}: {source} in {target}'s frame", reg.transform))
-        console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
-                                    "{:.3g}"))
-        console.print(f"fitness {reg.fitness:.3f}, inlier RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s",
-                      highlight=False)
-        if reg.rejected:
-            err_console.print(f"registration refused ({reg.rejected}): the guess is returned", highlight=False)
+        title = f"{reg.method}: {source} in {target}'s frame"
+        if not reg.success:
+            title = f"FAILED, not an answer ({'the guess' if zlock else 'best candidate'}): {title}"
+        console.print(_matrix_table(title, reg.transform))
+        if reg.success:
+            console.print(_matrix_table(f"covariance (m, rad): {reg.covariance_model}", reg.covariance, reg.axes,
+                                        "{:.3g}"))
+        console.print(_quality_line(reg), highlight=False)
         if json_out is not None:
-            _write_json(json_out, {"source": source, "target": target, "method": reg.method,
-                                   "transform": reg.transform.tolist(), "covariance": reg.covariance.tolist(),
-                                   "axes": list(reg.axes), "fitness": reg.fitness, "rmse": reg.rmse,
-                                   "covariance_model": reg.covariance_model, "seconds": reg.seconds,
-                                   "rejected": reg.rejected})
+            _write_json(json_out, {"source": source, "target": target, "method": reg.method, "success": reg.success,
+                                   "reason": reg.reason,
+                                   "transform": reg.transform.tolist() if reg.success else None,
+                                   "candidate": reg.transform.tolist(),
+                                   "covariance": reg.covariance.tolist() if reg.success else None,
+                                   "axes": list(reg.axes), "quality": {k: _finite(v) for k, v in reg.quality.items()},
+                                   "fitness": _finite(reg.fitness), "rmse": _finite(reg.rmse),
+                                   "covariance_model": reg.covariance_model,
+                                   "seconds": reg.seconds, "rejected": reg.rejected})
+        if not reg.success:
+            err_console.print(f"zenloc: registration FAILED: {reg.reason}", markup=False, highlight=False,
+                              soft_wrap=True)
+            raise typer.Exit(NotReady.exit_code)
+
+
+def _finite(v):
+    """JSON has no NaN or infinity: null (a failed fit may have no RMSE, a singular one no sigma)."""
+    return None if isinstance(v, float) and not np.isfinite(v) else v
+
+
+def _quality_line(reg) -> str:
+    q = reg.quality
+    if not q:                                       # z-lock
+        return f"fitness {reg.fitness:.3f}, RMSE {reg.rmse * 1000:.3f} mm, {reg.seconds:.2f} s"
+    return (f"overlap {100 * q['overlap_source']:.0f} % of the source, {100 * q['overlap_target']:.0f} % of the "
+            f"target within {q['inlier_distance'] * 1000:.3g} mm (spacing {q['spacing'] * 1000:.3g} mm), "
+            f"sharpness {100 * q['sharpness']:.0f} %, RMSE {q['rmse'] * 1000:.3g} mm, "
+            f"{q['agreement']} of {q['hypotheses']} hypotheses agree, runner-up {100 * q['runner_up']:.0f} %, "
+            f"1-sigma {q['sigma'] * 1000:.3g} mm, {reg.seconds:.2f} s")
 
 
 @graph_app.command("optimize")
