@@ -135,6 +135,17 @@ def _read_log(path: Path, seconds: Optional[float]):
         raise DataError(f"cannot read log {path}: {exc}") from None
     if not data.scans:
         raise DataError(f"log {path} has no laser scans")
+    notes = []
+    if data.skipped_types:
+        notes.append("skipped " + ", ".join(f"{n} {k}" for k, n in sorted(data.skipped_types.items())))
+    if data.bad_lines:
+        first = "; ".join(f"line {n}: {why}" for n, why in data.bad_line_samples[:2])
+        notes.append(f"{data.bad_lines} bad lines skipped ({first})")
+    if data.file_order:
+        notes.append(f"stamps unusable: records in file order, {data.scan_period:g} s per scan")
+    if notes:
+        err_console.print(f"zenloc: {path.name}: {len(data.scans)} {data.laser_type or 'laser'} scans; "
+                          + "; ".join(notes), markup=False, highlight=False, soft_wrap=True)
     return data
 
 
