@@ -68,3 +68,13 @@ def estimate_normals(points: np.ndarray, k: int = 7, radius: float = 0.5) -> tup
 def make_scan_points(points: np.ndarray, k: int = 7, radius: float = 0.5) -> ScanPoints:
     normals, weights = estimate_normals(points, k, radius)
     return ScanPoints(points, normals, weights)
+
+
+def scan_message_points(msg, max_usable_range: float | None = None):
+    """A LaserScan2D's returns as points in base_link (through its mount), and the odometry
+    pose it carries (None if it carries none)."""
+    m = msg.mount
+    points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
+                              mount=(m.x, m.y, m.theta), max_usable_range=max_usable_range)
+    odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
+    return points, odom

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from frontends.laser2d import Laser2DConfig, Laser2DFrontend
 from frontends.map_reference import MapMatchConfig, MapReference
 from frontends.relocalize import RelocalizeResult, Relocalizer, RelocalizerConfig
-from frontends.scan2d import make_scan_points, ranges_to_points
+from frontends.scan2d import make_scan_points, scan_message_points
 from graph.fuser import FuserConfig
 from graph.window import SlidingWindow2D, WindowConfig
 from pipelines.contract import Capability, Counters, Outcome
@@ -94,10 +94,7 @@ class LaserLocalization(OdometryFusion):
     # -- scans -------------------------------------------------------------------------------
     def add(self, msg: LaserScan2D) -> Outcome:
         """One LaserScan2D: its ranges as points in base_link (through its mount), then add_scan."""
-        m = msg.mount
-        points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
-                                  mount=(m.x, m.y, m.theta), max_usable_range=self.config.laser.max_range)
-        odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
+        points, odom = scan_message_points(msg, self.config.laser.max_range)
         return replace(self.add_scan(msg.stamp, points, odom), fused=self.fused_pose())
 
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:

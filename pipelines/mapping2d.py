@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.laser2d import FrontendResult, Laser2DConfig, Laser2DFrontend, odometry_covariance
 from frontends.loop_closure import LoopConfig, LoopVerifier, NeighbourConfig, NeighbourMatcher, relative_submap
-from frontends.scan2d import ScanPoints, make_scan_points, ranges_to_points
+from frontends.scan2d import ScanPoints, make_scan_points, scan_message_points
 from graph.fuser import FuserConfig
 from graph.loop_closer import LoopCloser
 from graph.loops import ConsistencyConfig, LoopSearchConfig
@@ -115,10 +115,7 @@ class LaserMapping(OdometryFusion):
     # -- scans: the local match, the graph, the loops, the correction ------------------------
     def add(self, msg: LaserScan2D) -> Outcome:
         """One LaserScan2D: its ranges as points in base_link (through its mount), then add_scan."""
-        m = msg.mount
-        points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
-                                  mount=(m.x, m.y, m.theta), max_usable_range=self.config.laser.max_range)
-        odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
+        points, odom = scan_message_points(msg, self.config.laser.max_range)
         return replace(self.add_scan(msg.stamp, points, odom), fused=self.fused_pose())
 
     def add_scan(self, stamp: float, points: np.ndarray, odom_pose=None) -> Outcome:
