@@ -17,24 +17,34 @@ from proto.errors import BadInput, DataError
 
 __all__ = ["CLOUD_SUFFIXES", "read_cloud", "write_cloud", "load_cloud", "ply_bytes"]
 
-CLOUD_SUFFIXES = (".ply", ".pcd")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts", ".3d")
+_WRITABLE = (".ply", ".pcd")
 
 
-def _suffix(path: Path) -> str:
+def _suffix(path: Path, kinds=CLOUD_SUFFIXES) -> str:
     suffix = path.suffix.lower()
-    if suffix not in CLOUD_SUFFIXES:
-        raise DataError(f"{path}: not a point cloud file (.ply or .pcd)")
+    if suffix not in kinds:
+        raise DataError(f"{path}: not a point cloud file ({', '.join(kinds)})")
     return suffix
 
 
 def read_cloud(path: str | Path) -> np.ndarray:
-    """(N, 3) float64 points of a PLY or PCD file; non-finite points dropped."""
+    """(N, 3) float64 points of a PLY, PCD, XYZ or PTS file (open3d), or a 3DTK scan (.3d: x y z
+    in centimetres, formats/uos.py), in metres; non-finite points dropped."""
     import open3d as o3d  # noqa: PLC0415
 
     path = Path(path)
-    _suffix(path)
+    suffix = _suffix(path)
     if not path.is_file():
         raise DataError(f"point cloud not found: {path}")
+    if suffix == ".3d":
+        from formats.uos import read_uos_points  # noqa: PLC0415
+
+        try:
+            pts = read_uos_points(path)
+        except ValueError as exc:
+            raise DataError(f"cannot read 3DTK scan {path}: {exc}") from None
+        return pts[np.isfinite(pts).all(axis=1)]
     # open3d does not raise on a bad file: it warns and returns an empty cloud
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         pts = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
@@ -49,7 +59,7 @@ def write_cloud(path: str | Path, points: np.ndarray) -> Path:
     import open3d as o3d  # noqa: PLC0415
 
     path = Path(path)
-    _suffix(path)
+    _suffix(path, _WRITABLE)
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise BadInput(f"points must have shape (N, 3), got {pts.shape}")
@@ -77,9 +87,6 @@ def load_cloud(spec: str | Path) -> np.ndarray:
             raise DataError(f"{text}: the first PointCloud2 has no finite points")
         return points
     raise DataError(f"{text}: no PointCloud2 message")
-
-
-# --------------------------------------------------------------------------- registration
 
 
 def ply_bytes(points: np.ndarray) -> bytes:

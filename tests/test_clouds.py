@@ -37,9 +37,13 @@ def test_unreadable_clouds_are_data_errors(tmp_path):
     junk.write_text("this is no point cloud\n")
     with pytest.raises(DataError, match="cannot read point cloud"):
         read_cloud(junk)
-    (tmp_path / "c.xyz").write_text("1 2 3\n")
-    with pytest.raises(DataError, match=r"\.ply or \.pcd"):
-        read_cloud(tmp_path / "c.xyz")
+    (tmp_path / "c.xyz").write_text("1 2 3\n2 3 4\n")
+    np.testing.assert_allclose(read_cloud(tmp_path / "c.xyz"), [[1, 2, 3], [2, 3, 4]])   # x y z per line
+    (tmp_path / "c.las").write_text("1 2 3\n")
+    with pytest.raises(DataError, match=r"\.ply, \.pcd"):
+        read_cloud(tmp_path / "c.las")
+    with pytest.raises(DataError, match=r"\.ply, \.pcd\)"):
+        write_cloud(tmp_path / "c.xyz", np.zeros((4, 3)))
     with pytest.raises(BadInput, match=r"\(N, 3\)"):
         write_cloud(tmp_path / "bad.ply", np.zeros((4, 2)))
     res = invoke("register", junk, tmp_path / "missing.ply")
@@ -80,3 +84,14 @@ def test_register_zlock_on_a_room_pair_through_a_bag(tmp_path):
     assert reg["rejected"] == "" and np.array(reg["covariance"]).shape == (3, 3)
     assert errors(guess, truth)[0] > 0.03 and pos < 0.01 and head < 0.2, (pos, head)
     assert invoke("register", tmp_path / "source.pcd", tmp_path / "source.pcd", "--guess", "1,2").exit_code == 2
+
+
+@pytest.mark.realdata
+def test_a_3dtk_scan_reads_as_a_cloud_in_metres(data_dir):
+    from formats.uos import read_uos_points
+
+    path = data_dir / "nodding3d" / "scan000.3d"
+    pts = read_cloud(path)
+    np.testing.assert_array_equal(pts, read_uos_points(path))
+    assert pts.shape == (81360, 3) and 1.0 < np.ptp(pts[:, 0]) < 100.0     # metres, not centimetres
+    np.testing.assert_array_equal(load_cloud(str(path)), pts)
