@@ -54,7 +54,25 @@ def test_odometry_and_scans_reach_the_pipeline_in_the_order_sent(harness):
         sent.append(("scan" if i % 3 == 0 else "odom", msg.stamp))
         h.send("order", msg)
     h.idle(order=300)
-    assert RECORDED["order"] == sent
+    got = RECORDED["order"]
+    st = h.service.robot_status("order")
+    # Behind by a quarter of its queue, the worker keeps only the newest of consecutive
+    # odometry messages: what arrives is what was sent, in order, minus superseded odometry.
+    assert len(got) + st.odom_coalesced == len(sent)
+    it = iter(enumerate(sent))
+    dropped = []
+    for item in got:
+        for j, s in it:
+            if s == item:
+                break
+            dropped.append(j)
+        else:
+            pytest.fail(f"{item} arrived out of order or was never sent")
+    dropped += [j for j, _ in it]
+    assert [s for s in sent if s[0] == "scan"] == [g for g in got if g[0] == "scan"]   # no scan lost
+    # each superseded message is odometry whose successor (before any scan) is odometry too
+    assert all(sent[j][0] == "odom" and j + 1 < len(sent) and sent[j + 1][0] == "odom" for j in dropped)
+    assert sent[-1] in got
 
 
 def test_scan_ack_and_trajectory_query(harness):
