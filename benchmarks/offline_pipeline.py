@@ -23,38 +23,64 @@ ap = argparse.ArgumentParser()
 ap.add_argument("log", default="intel", nargs="?")
 ap.add_argument("--seconds", type=float, default=None)
 ap.add_argument("--config", default="{}", help="PipelineConfig overrides as JSON")
+ap.add_argument("--reference", default=None,
+                help="npz of keyframe keys and poses (another run's, --save-reference): judge every loop factor against it")
+ap.add_argument("--save-reference", default=None, help="write this run's final keyframe keys and poses (npz)")
 ap.add_argument("--batch-check", action="store_true",
                 help="also optimize the final graph in one batch and print the largest difference to iSAM2's")
 args = ap.parse_args()
 log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
-rel = load_relations(DATA / f"{args.log}.relations")
+# fr-clinic_robotlaser has no ground truth: its loops and their consistency are what it says
+rel = load_relations(DATA / f"{args.log}.relations") if (DATA / f"{args.log}.relations").exists() else None
 from pipelines.mapping2d import PipelineConfig  # noqa: E402
 import json as _json  # noqa: E402
 pipe = LaserMapping("bench", PipelineConfig(**_json.loads(args.config)))
 written = []
-t = time.perf_counter()
+t, cpu = time.perf_counter(), time.process_time()
 for r, _, _ in feed(pipe, log.records):
     written.append(r.stamp_written)
-dt = time.perf_counter() - t
+dt, cpu = time.perf_counter() - t, time.process_time() - cpu
 _, poses = pipe.trajectory()
 st = np.asarray(written)
-if args.seconds is not None:
+if args.seconds is not None and rel is not None:
     keep = (rel[:, 0] <= st.max()) & (rel[:, 1] <= st.max()) & (rel[:, 0] >= st.min()) & (rel[:, 1] >= st.min())
     rel = rel[keep]
-e = relation_error(st, poses, rel)
+e = relation_error(st, poses, rel) if rel is not None else None
 print(f"{args.log}: {len(st)} scans, {len(pipe.graph)} keyframes, loops {pipe.loops_accepted} accepted "
       f"{pipe.loops_rejected} rejected, fallbacks {pipe.frontend.fallbacks}")
 print(f"  wall {dt:.1f} s for {log.duration:.0f} s of data ({log.duration / dt:.1f}x real time), "
-      f"{1e3 * dt / len(st):.2f} ms/scan, peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
-print(f"  relations: {e.row()}")
-# The worst relations say where to look.
-worst = np.argsort(e.trans)[::-1][:8]
-t0 = log.records[0].stamp
-for w in worst:
-    print(f"    worst: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
-short = np.flatnonzero(np.abs(rel[:, 1] - rel[:, 0]) < 5.0)
-for w in short[np.argsort(e.trans[short])[::-1][:5]]:
-    print(f"    worst short: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
+      f"{1e3 * dt / len(st):.2f} ms/scan, cpu {cpu:.1f} s ({1e3 * cpu / len(st):.2f} ms/scan), peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+print(f"  relations: {e.row() if e is not None else 'none (no ground truth)'}")
+rep = pipe.loop_report()
+book = pipe.loops.book
+print(f"  loops: accepted {rep['accepted']}, in graph {rep['in_graph']}, precision "
+      f"{rep['precision'] if rep['precision'] is None else round(100 * rep['precision'], 2)} % "
+      f"(violated {rep['violated']}), removed by TLS {rep['removed']}, verified {rep['verified']}, "
+      f"global searches {rep['global_searches']} ({rep['global_accepted']} accepted)")
+print(f"  place recognition: {rep.get('places', 0)} hypotheses, {rep.get('place_agreed', 0)} the graph agreed with, "
+      f"{rep.get('place_excluded', 0)} excluded by the marginal, {rep.get('place_verified', 0)} verified "
+      f"({rep.get('place_beyond', 0)} beyond the gate), {rep.get('place_accepted', 0)} matched")
+print("  verification time by kind (s): " + ", ".join(f"{k} {v / 1e3:.1f}" for k, v in book.verify_ms.items()))
+for name in ("place", "loop", "backend"):
+    ms = np.asarray(getattr(book, f"{name}_ms", []) or [0.0])
+    print(f"  {name} ms per keyframe: median {np.median(ms):.2f}, p99 {np.percentile(ms, 99):.2f}, "
+          f"total {ms.sum() / 1e3:.1f} s")
+if args.reference:
+    from evaluation.drift import loop_truth  # noqa: E402
+    ref = np.load(args.reference)
+    truth = loop_truth(pipe, {int(k): p for k, p in zip(ref["keys"], ref["poses"])})
+    print(f"  loops against {args.reference}: {truth}")
+if args.save_reference:
+    np.savez(args.save_reference, keys=np.asarray(pipe.graph.keys), poses=pipe.graph.poses())
+if e is not None:
+    # The worst relations say where to look.
+    worst = np.argsort(e.trans)[::-1][:8]
+    t0 = log.records[0].stamp
+    for w in worst:
+        print(f"    worst: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
+    short = np.flatnonzero(np.abs(rel[:, 1] - rel[:, 0]) < 5.0)
+    for w in short[np.argsort(e.trans[short])[::-1][:5]]:
+        print(f"    worst short: t1={rel[w, 0] - t0:8.1f}s t2={rel[w, 1] - t0:8.1f}s  trans {e.trans[w]:.3f} m rot {e.rot_deg[w]:.2f} deg")
 if args.batch_check:
     t = time.perf_counter()
     d = pipe.graph.poses(fresh=True) - pipe.graph.batch_poses()
