@@ -126,11 +126,14 @@ class GridPyramid:
 
 
 def search_wide(grid: LikelihoodGrid, points: np.ndarray, guess, window_xy: float, window_theta: float,
-                step_theta: float, depth: int = 4) -> tuple[np.ndarray, float]:
+                step_theta: float, depth: int = 2) -> tuple[np.ndarray, float]:
     """The exhaustive search's answer (the best pose of the window on the grid) by branch
     and bound: blocks of 2^depth cells are scored by the pyramid's bound, and only those
     whose bound beats the best full-resolution score found so far are split. A window of
-    +-4 m and +-45 deg costs a few per cent of the exhaustive search."""
+    +-4 m and +-45 deg costs a few per cent of the exhaustive search. Depth 2 (blocks of
+    4 x 4 cells) is the fastest on indoor submaps: a coarser bound is near 1 everywhere and
+    prunes little (FR079 keyframe submaps, same answers: +-2 m / +-9 deg 5.6 ms at depth 2,
+    13.9 ms at 4; +-4 m / +-45 deg 45 ms and 74 ms)."""
     guess = np.asarray(guess, float)
     pyr = GridPyramid.build(grid, depth)
     thetas = guess[2] + np.arange(-window_theta, window_theta + 1e-9, step_theta)

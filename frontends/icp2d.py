@@ -19,6 +19,9 @@ from frontends.scan2d import ScanPoints, make_scan_points
 from proto.se2 import rotate_vectors, transform_points, wrap
 
 
+_TINY = 1e-9 * np.eye(3)   # keeps a degenerate normal matrix solvable
+
+
 class ICPConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     max_iterations: int = Field(30, ge=1)
@@ -32,6 +35,14 @@ class ICPConfig(BaseModel):
     # 3.5 effective points: NEES 1.65 on Intel's, 5.97 on FR079's relation pairs
     # (benchmarks/bench_matchers_real.py); the error does not shrink with the beam count.
     noise: MatchNoise = MatchNoise(effective_points=3.5)
+    # A normal fitted to a few close points is tilted by their range noise; along a
+    # corridor's walls those tilts add up to information the scan does not have (in a
+    # simulated corridor, a loop match 17 m off along it claimed a sigma of 2.4 cm there).
+    # honest_normals: in the covariance, a correspondence informs the weakest translation
+    # direction only where its normal's component along it exceeds normal_noise_sigmas times
+    # that normal's own angular noise (from its line fit: the weight 1 - l_min / l_max).
+    honest_normals: bool = False
+    normal_noise_sigmas: float = Field(3.0, gt=0)
 
 
 @dataclass(frozen=True)
@@ -93,8 +104,9 @@ class PointToLineICP:
             J, r, w, _ = self._linearize(reference, points, pose, gate, pw)
             if len(r) < cfg.min_inliers or w.sum() <= 1e-9:
                 break
-            H = (J * w[:, None]).T @ J
-            g = (J * w[:, None]).T @ r
+            Jw = (J * w[:, None]).T
+            H = Jw @ J
+            g = Jw @ r
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
                 info = cfg.noise.scale(w.sum()) * max(float((w * r * r).sum() / w.sum()), 1e-6)
@@ -103,7 +115,7 @@ class PointToLineICP:
                 H = H / info + prior_info
                 g = g / info + prior_info @ off
             try:
-                delta = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
+                delta = -np.linalg.solve(H + _TINY, g)
             except np.linalg.LinAlgError:
                 break
             scale = 1.0 if level == len(levels) - 1 else 10.0
@@ -126,10 +138,12 @@ class PointToLineICP:
         # Out of iterations at the finest gate is a match (a point hopping across the
         # gate keeps the steps from vanishing); not reaching that gate is not.
         converged = converged or (it >= cfg.max_iterations and level == len(levels) - 1)
-        J, r, w, _ = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
+        J, r, w, ok = self._linearize(reference, points, pose, cfg.min_correspondence, pw)
         m = len(r)
         if m < cfg.min_inliers:
             return failed_match(pose, n, self.name, m, it)
+        if cfg.honest_normals:
+            J = self._honest_jacobian(J, w, reference.weights[self._last_idx])
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
         cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise),
@@ -137,18 +151,38 @@ class PointToLineICP:
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
+    def _honest_jacobian(self, J: np.ndarray, w: np.ndarray, normal_weights: np.ndarray) -> np.ndarray:
+        """J with each row's translation part along the weakest direction removed where the
+        reference normal's component there is within its own noise (see honest_normals)."""
+        Ht = (J[:, :2] * w[:, None]).T @ J[:, :2]
+        _, vec = np.linalg.eigh(0.5 * (Ht + Ht.T))
+        u = vec[:, 0]                                   # the weakest translation direction
+        c = J[:, :2] @ u                                # each normal's component along it
+        k = max(self.normal_neighbours - 2, 1)
+        noise = np.sqrt(np.clip(1.0 - normal_weights, 0.0, 1.0) / k)   # rad, the normal's angular sigma
+        fake = np.abs(c) <= self.config.normal_noise_sigmas * noise
+        J = J.copy()
+        J[:, :2] -= np.where(fake, c, 0.0)[:, None] * u[None, :]
+        return J
+
     def _linearize(self, ref: Reference, points, pose, gate, pw):
+        # (the hot loop of every match: arrays filled in place rather than stacked, same values)
         c, s = np.cos(pose[2]), np.sin(pose[2])
         px = c * points[:, 0] - s * points[:, 1]
         py = s * points[:, 0] + c * points[:, 1]
-        q = np.column_stack([px + pose[0], py + pose[1]])
+        q = np.empty((len(px), 2))
+        np.add(px, pose[0], out=q[:, 0])
+        np.add(py, pose[1], out=q[:, 1])
         dist, idx = ref.tree.query(q, k=1, distance_upper_bound=gate)
         ok = np.isfinite(dist)
         idx = idx[ok]
+        self._last_idx = idx
         nrm = ref.normals[idx]
         d = q[ok] - ref.points[idx]
-        r = (nrm * d).sum(axis=1)
-        J = np.column_stack([nrm[:, 0], nrm[:, 1], -nrm[:, 0] * py[ok] + nrm[:, 1] * px[ok]])
+        r = nrm[:, 0] * d[:, 0] + nrm[:, 1] * d[:, 1]
+        J = np.empty((len(idx), 3))
+        J[:, :2] = nrm
+        J[:, 2] = -nrm[:, 0] * py[ok] + nrm[:, 1] * px[ok]
         a = np.abs(r)
         huber = np.where(a <= self.config.huber, 1.0, self.config.huber / np.maximum(a, 1e-12))
         w = huber * ref.weights[idx] * pw[ok]

@@ -9,6 +9,7 @@ guess.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ from proto.factors import RelativePoseFactor
 from frontends.icp2d import ICPConfig, PointToLineICP, Reference, build_reference
 from frontends.matching import MatchResult
 from frontends.scan2d import ScanPoints
-from proto.se2 import between, wrap
+from proto.se2 import between, transform_points, wrap
 
 
 class LoopConfig(BaseModel):
@@ -32,7 +33,10 @@ class LoopConfig(BaseModel):
     covariance_inflation: float = Field(10.0, ge=1.0, description="loop factor covariance / match covariance")
     max_sigma: float = Field(0.025, gt=0, description="largest position sigma of an accepted match (m)")
     correlative: CorrelativeConfig = CorrelativeConfig()
-    icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.08)
+    icp: ICPConfig = ICPConfig(max_correspondence=0.3, min_correspondence=0.08, honest_normals=True)
+    # A loop the graph's covariance excluded (a place hypothesis beyond the joint marginal's
+    # gate) is a look-alike more often than not: it must explain more of the scan.
+    strict_min_inlier_ratio: float = Field(0.85, ge=0, le=1)
     # A global search (window wider than correlative's) finds look-alikes more easily: it
     # needs a better score.
     wide_min_score: float = Field(0.6, ge=0, le=1, description="correlative score needed by a wide search")
@@ -52,27 +56,65 @@ class LoopVerifier:
         self.config = config or LoopConfig()
         self.icp = PointToLineICP(self.config.icp)
         self.correlative = CorrelativeMatcher(self.config.correlative)
+        # Submaps by the caller's key (which keyframes, at which poses): successive keyframes
+        # verify against the same submap until the graph's estimate moves, and its ICP
+        # reference (a KD-tree) and likelihood grid cost as much as a match.
+        self._submaps: OrderedDict = OrderedDict()
+
+    def _submap(self, submap, key):
+        """[reference or None, grid or None] of a submap, shared under ``key`` (None: not kept)."""
+        if key is None:
+            return [None, None]
+        entry = self._submaps.get(key)
+        if entry is None:
+            entry = self._submaps[key] = [None, None]
+            if len(self._submaps) > 16:
+                self._submaps.popitem(last=False)
+        else:
+            self._submaps.move_to_end(key)
+        return entry
 
     def verify(self, key_j: int, submap: list[tuple[np.ndarray, ScanPoints]], key_k: int,
                scan_k: ScanPoints, guess, search: bool = True,
-               window: tuple[float, float] | None = None) -> LoopVerdict:
+               window: tuple[float, float] | None = None, strict: bool = False,
+               icp_first: bool = True, submap_key=None) -> LoopVerdict:
         """submap: (pose relative to j, scan) pairs; guess: pose of k relative to j.
 
         window (m, rad): a global search, for a guess the graph is unsure of (large
         drift): when ICP from the guess fails, branch and bound over that window instead
-        of the correlative default.
+        of the correlative default. strict: the match must hold strict_min_inlier_ratio.
+        icp_first False: straight to the search (a place hypothesis: its translation is only
+        "near j", from where ICP seldom converges, and a failing ICP costs twice the search).
+        submap_key: a hashable that names this exact submap (its keyframes and their poses):
+        its reference and grid are kept for the next verification against it.
         """
         cfg = self.config
-        reference = build_reference(submap)
         guess = np.asarray(guess, float)
+        kept = self._submap(submap, submap_key)
+
+        def reference_of():
+            if kept[0] is None:
+                kept[0] = build_reference(submap)
+            return kept[0]
+
+        def grid_of():
+            if kept[1] is None:
+                kept[1] = self.correlative.grid(reference_of().points if kept[0] is not None or icp_first else
+                                                np.concatenate([transform_points(p, sc.points) for p, sc in submap]))
+            return kept[1]
+
+        reference = reference_of() if icp_first else None
         # ICP straight from the graph's guess is enough when drift is small; the
         # correlative search (100x the cost) runs only when that fails.
-        match = self.icp.match(reference, scan_k.points, guess)
-        problem = self._problem(match)
+        if icp_first:
+            match = self.icp.match(reference, scan_k.points, guess)
+            problem = self._problem(match, strict)
+        else:
+            match, problem = None, "no icp from the guess"
         score = float("nan")
         used_search = False
         if problem is not None and search:
-            grid = self.correlative.grid(reference.points)
+            grid = grid_of()
             if window is None:
                 found, need = self.correlative.match(grid, scan_k.points, guess), cfg.min_score
             else:
@@ -80,8 +122,8 @@ class LoopVerifier:
             score = found.score
             if score < need:
                 return LoopVerdict(False, f"correlative score {score:.2f} < {need}", None, None, score)
-            match = self.icp.match(reference, scan_k.points, found.pose)
-            problem = self._problem(match)
+            match = self.icp.match(reference_of(), scan_k.points, found.pose)
+            problem = self._problem(match, strict)
             used_search = True
         if problem is not None:
             return LoopVerdict(False, problem, None, match, score)
@@ -95,7 +137,7 @@ class LoopVerifier:
         return LoopVerdict(True, "ok", factor, match, score)
 
 
-    def _problem(self, match: MatchResult) -> str | None:
+    def _problem(self, match: MatchResult, strict: bool = False) -> str | None:
         cfg = self.config
         if not match.converged:
             return "icp did not converge"
@@ -103,8 +145,9 @@ class LoopVerifier:
         if sigma > cfg.max_sigma:
             # A corridor: along it the match is any of many local minima.
             return f"degenerate match (sigma {sigma:.3f} m > {cfg.max_sigma})"
-        if match.inlier_ratio < cfg.min_inlier_ratio:
-            return f"inlier ratio {match.inlier_ratio:.2f} < {cfg.min_inlier_ratio}"
+        need = cfg.strict_min_inlier_ratio if strict else cfg.min_inlier_ratio
+        if match.inlier_ratio < need:
+            return f"inlier ratio {match.inlier_ratio:.2f} < {need}"
         if match.rmse > cfg.max_rmse:
             return f"rmse {match.rmse:.3f} > {cfg.max_rmse}"
         return None

@@ -30,12 +30,36 @@ class LoopSearchConfig(BaseModel):
     # A global search: after ``global_after`` m without an accepted loop, or when the gate
     # is wider than the verifier's window, the best gated candidate is verified by a
     # branch-and-bound search over a window as wide as the gate (within these bounds).
+    # With place recognition on, the blind global search (the nearest gated candidate, whatever
+    # its view, searched over the whole fixed window) is off: place hypotheses say where to
+    # search. Full logs before place recognition: Intel 53 global searches, FR079 6, none accepted.
+    global_search: bool = Field(True, description="the global search after global_after m (only without place)")
     global_after: float = Field(20.0, gt=0, description="m travelled without an accepted loop")
     global_every: int = Field(10, ge=1, description="keyframes between global searches")
     global_window_xy: float = Field(4.0, gt=0)
     global_window_theta: float = Field(np.radians(45.0), gt=0)
     local_window_xy: float = Field(1.0, gt=0, description="what the verifier's default search covers (m)")
     local_window_theta: float = Field(np.radians(20.0), gt=0)
+    # Place recognition (the pipeline's descriptors): older keyframes anywhere in the map
+    # whose place looks like the new one's, each with a heading hypothesis. One the graph
+    # already puts near the new keyframe is left to the candidates above; one it does not is
+    # verified by a search around the place's hypothesis (the query within place_window_xy
+    # of the older keyframe, at the hypothesis' heading) when the joint marginal of the two
+    # keyframes allows it (place_chi2, 3 dof), and, with place_beyond_gate, also when the
+    # marginal excludes it (a drift its covariances do not know of): such a loop is taken
+    # only with another agreeing loop from a keyframe at least place_confirm_path m away.
+    place: bool = True
+    place_verify: int = Field(1, ge=0, description="place hypotheses verified per keyframe")
+    place_window_xy: float = Field(2.0, gt=0, description="m from an alike keyframe the query may be")
+    place_chi2: float = Field(16.3, gt=0, description="chi2 gate, 3 dof (16.3: 99.9 %)")
+    place_beyond_gate: bool = True
+    # Place recognition is asked only when lost: after this many metres without an accepted
+    # loop (a graph that keeps closing loops where it is agrees with itself, and its gate is
+    # tight: hypotheses against it are look-alikes, and cost a verification each).
+    place_after: float = Field(5.0, ge=0, description="m travelled without an accepted loop")
+    place_confirm_path: float = Field(1.0, ge=0, description="m of path between two loops confirming each other")
+    place_sequence: int = Field(3, ge=1, description="keyframes back a hypothesis beyond the gate must be agreed with")
+    place_strict_similarity: float = Field(0.9, ge=0, le=1, description="descriptor similarity a hypothesis beyond the gate needs")
 
 
 def loop_candidates(poses: np.ndarray, path_length: np.ndarray, current: int,
@@ -89,6 +113,23 @@ def search_window(cov, chi2: float) -> tuple[float, float]:
     return xy, float(np.sqrt(chi2 * max(cov[2, 2], 0.0)))
 
 
+def place_gate(guess, heading: float, heading_window: float, cov, radius: float) -> float:
+    """Squared Mahalanobis distance (3 dof) from the graph's guess (pose of k in j's frame;
+    ``cov`` its covariance in k's tangent) to the nearest pose a place hypothesis allows: k
+    within ``radius`` of j, its heading within ``heading_window`` of ``heading``."""
+    g = np.asarray(guess, float)
+    t = g[:2]
+    n = float(np.hypot(*t))
+    shrunk = t * max(0.0, 1.0 - radius / n) if n > 0 else t
+    dth = float((g[2] - heading + np.pi) % (2 * np.pi) - np.pi)
+    dth = np.sign(dth) * max(0.0, abs(dth) - heading_window)
+    c, s = np.cos(g[2]), np.sin(g[2])
+    T = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])   # k's tangent -> j's axes
+    P = T @ np.asarray(cov, float) @ T.T + 1e-9 * np.eye(3)
+    e = np.array([shrunk[0], shrunk[1], dth])
+    return float(e @ np.linalg.solve(P, e))
+
+
 def nearest_rows(poses: np.ndarray, current: int, end: int, radius: float, count: int, spacing: int,
                  exclude=()) -> list[int]:
     """Up to ``count`` rows below ``end`` within ``radius`` of row ``current``, nearest first,
@@ -117,6 +158,13 @@ class LoopBook:
     gated_out: int = 0           # radius candidates the gate said the graph excludes
     global_searches: int = 0
     global_accepted: int = 0
+    places: int = 0              # place-recognition hypotheses returned
+    place_agreed: int = 0        # ... that the graph's estimate already agreed with
+    place_excluded: int = 0      # ... that the joint marginal excluded (not verified)
+    place_verified: int = 0      # ... verified around their hypothesis
+    place_beyond: int = 0        # ... of those, beyond the marginal's gate
+    place_unconfirmed: int = 0   # beyond the gate, not verified: no recent hypothesis agreed
+    place_accepted: int = 0      # ... verified (before the consistency check)
     last_loop_path: float = 0.0  # path length at the last accepted loop
     last_global_row: int = -10**9
     neighbour_factors: int = 0   # Lu-Milios factors added
@@ -125,6 +173,8 @@ class LoopBook:
     removed: int = 0             # loop factors the periodic TLS check took out
     neighbour_ms: list = field(default_factory=list)   # per keyframe: neighbour matching
     loop_ms: list = field(default_factory=list)        # per keyframe: loop search + verification
+    place_ms: list = field(default_factory=list)       # per keyframe: place descriptor + retrieval
+    verify_ms: dict = field(default_factory=lambda: {"near": 0.0, "wide": 0.0, "place": 0.0})  # totals by kind
     backend_ms: list = field(default_factory=list)     # per keyframe: iSAM2 updates + estimate
     backend_cpu_ms: list = field(default_factory=list)  # the same in CPU time (a loaded machine's wall clock is not)
 
@@ -158,18 +208,24 @@ class LoopConsistency:
         self.pending: list[tuple[int, object]] = []   # (keyframe row at which it was found, factor)
         self.expired = 0
 
-    def offer(self, factor, poses: np.ndarray, current_row: int) -> list:
-        """Factors safe to add now (this one, and any pending one it confirms)."""
+    def offer(self, factor, poses: np.ndarray, current_row: int, path: float = 0.0, separation: float = 0.0) -> list:
+        """Factors safe to add now (this one, and any pending one it confirms). ``path``: the
+        path length at the new keyframe; ``separation``: this loop (and any it confirms)
+        needs its confirming loop from a keyframe at least this far along the path (a loop
+        the graph's covariance excluded: two views of one look-alike place agree too)."""
         cfg = self.config
         j, k = factor.from_key, factor.to_key
-        alive = [(r, f) for r, f in self.pending if current_row - r <= cfg.window]
+        alive = [p for p in self.pending if current_row - p[0] <= cfg.window]
         self.expired += len(self.pending) - len(alive)
         self.pending = alive
         correction = between(between(poses[j], poses[k]), factor.delta)
-        if np.hypot(correction[0], correction[1]) < cfg.small_xy and abs(correction[2]) < cfg.small_theta:
+        if separation <= 0 and np.hypot(correction[0], correction[1]) < cfg.small_xy \
+                and abs(correction[2]) < cfg.small_theta:
             return [factor]
         confirmed = []
-        for r, other in self.pending:
+        for r, other, other_path, other_sep in self.pending:
+            if abs(path - other_path) < max(separation, other_sep):
+                continue
             j2, k2 = other.from_key, other.to_key
             # j -> k (loop) -> k2 (recent chain) -> j2 (other loop, reversed) vs j -> j2 (old chain).
             via_loops = compose(compose(factor.delta, between(poses[k], poses[k2])),
@@ -179,9 +235,9 @@ class LoopConsistency:
                 confirmed.append(other)
         if confirmed:
             ids = {id(f) for f in confirmed}
-            self.pending = [(r, f) for r, f in self.pending if id(f) not in ids]
+            self.pending = [p for p in self.pending if id(p[1]) not in ids]
             return confirmed + [factor]
-        self.pending.append((current_row, factor))
+        self.pending.append((current_row, factor, path, separation))
         return []
 
 

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from frontends.laser2d import FrontendResult, Laser2DConfig, Laser2DFrontend, odometry_covariance
 from frontends.loop_closure import LoopConfig, LoopVerifier, NeighbourConfig, NeighbourMatcher, relative_submap
+from frontends.place import PlaceConfig, PlaceRecognizer
 from frontends.scan2d import ScanPoints, make_scan_points, ranges_to_points
 from graph.fuser import FuserConfig
 from graph.loop_closer import LoopCloser
@@ -45,6 +46,9 @@ class PipelineConfig(BaseModel):
     consistency: ConsistencyConfig = ConsistencyConfig()
     # Lu-Milios: each new keyframe also matched against the overlapping earlier ones
     neighbours: NeighbourConfig = NeighbourConfig()
+    # Place recognition: a descriptor per keyframe, older keyframes anywhere in the map that
+    # look alike handed to the loop closer with a heading hypothesis (loop_search.place*).
+    place: PlaceConfig = PlaceConfig()
     fuser: FuserConfig = FuserConfig()
     odometry_sigma: tuple[float, float] = Field((0.1, 0.1), description="odometry factor noise per m / per rad")
     # The local matcher already uses odometry as its prior, so a second odometry
@@ -90,6 +94,7 @@ class LaserMapping(OdometryFusion):
         self.graph = PoseGraph2D(self.config.graph)
         self.verifier = LoopVerifier(self.config.loop)
         self.neighbours = NeighbourMatcher(self.config.neighbours)
+        self.places = PlaceRecognizer(self.config.place, self.config.laser.max_range)
         self.loops = LoopCloser(self.config.loop_search, self.config.consistency, batch=self.config.loop_batch,
                                 extra_updates=self.config.graph.loop_extra_updates)
         self._init_fusion(self.config.fuser)
@@ -112,6 +117,9 @@ class LaserMapping(OdometryFusion):
     def add(self, msg: LaserScan2D) -> Outcome:
         """One LaserScan2D: its ranges as points in base_link (through its mount), then add_scan."""
         m = msg.mount
+        if not len(self.places):
+            # the place descriptor's outer ring: what this sensor can see (set before the first keyframe)
+            self.places.max_range = min(float(msg.range_max), self.config.laser.max_range)
         points = ranges_to_points(msg.ranges, msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max,
                                   mount=(m.x, m.y, m.theta), max_usable_range=self.config.laser.max_range)
         odom = None if msg.odom is None else np.array([msg.odom.x, msg.odom.y, msg.odom.theta])
@@ -168,9 +176,18 @@ class LaserMapping(OdometryFusion):
         self.loops.add_keyframe_path(step)
         accepted = rejected = 0
         n = len(self.keyframes)
+        places = []
+        if self.config.place.enabled:
+            # the descriptor, once per keyframe; the places it looks like among the older ones
+            # when the loop closer asks (it is lost)
+            d = self.places.describe(kf.scan.points)
+            if self.loops.wants_places(n - 1):
+                places = self.places.query(d, n - self.loops.config.min_separation)
+            self.places.add(d)
+        t1b = time.perf_counter()
         if n % self.config.loop_every == 0 and result.factor is not None:
             loops, rejected = self.loops.close(n - 1, poses, cov, self.graph, [r.key for r in self.keyframes],
-                                               self._verifier(n - 1, poses), stamp)
+                                               self._verifier(n - 1, poses), stamp, places)
             accepted = len(loops)
         t2, c2 = time.perf_counter(), time.thread_time()
         factors.extend(self.loops.take_batch(n))
@@ -178,24 +195,29 @@ class LaserMapping(OdometryFusion):
         self._anchor_cov = self.loops.after_update(self.graph, kf.key, n)
         t3, c3 = time.perf_counter(), time.thread_time()
         book.neighbour_ms.append((t1 - t0) * 1e3)
-        book.loop_ms.append((t2 - t1) * 1e3)
+        book.place_ms.append((t1b - t1) * 1e3)
+        book.loop_ms.append((t2 - t1b) * 1e3)
         book.backend_ms.append((t3 - t2) * 1e3)
         book.backend_cpu_ms.append((c3 - c2) * 1e3)   # the same, in this thread's CPU time
         return accepted, rejected
 
     def _verifier(self, row: int, poses: np.ndarray):
-        """The loop closer's verify(j, guess, window): keyframe ``row``'s scan against a submap
+        """The loop closer's verify(j, guess, window, strict, hypothesis): keyframe ``row``'s scan against a submap
         of the keyframes around row j (up to ``loop_submap_half`` each side, none of the
         recent ones), with the frontend's loop verifier."""
         half = self.config.loop_submap_half
         end = row - self.loops.config.min_separation + 1
         current = self.keyframes[row]
 
-        def verify(j: int, guess, window):
+        def verify(j: int, guess, window, strict: bool = False, hypothesis: bool = False):
             lo, hi = max(0, j - half), min(end, j + half + 1)
-            neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, max(hi, j + 1))]
+            hi = max(hi, j + 1)
+            neighbours = [(poses[i], self.keyframes[i].scan) for i in range(lo, hi)]
+            # the same keyframes at the same poses are the same submap (kept by the verifier)
+            key = (j, lo, hi, poses[lo:hi].tobytes())
             return self.verifier.verify(self.keyframes[j].key, relative_submap(poses[j], neighbours),
-                                        current.key, current.scan, guess, window=window)
+                                        current.key, current.scan, guess, window=window, strict=strict,
+                                        icp_first=not hypothesis, submap_key=key)
 
         return verify
 
@@ -242,7 +264,7 @@ class LaserMapping(OdometryFusion):
         removed = {id(f) for f in g.removed}
         return StoredMap(self.name, kfs, [f for f in g.factors if id(f) not in removed], scans,
                          {"loops_accepted": self.loops_accepted, "loops_rejected": self.loops_rejected,
-                          "frozen": True})
+                          "place_range": self.places.max_range, "frozen": True})
 
     def changes(self) -> ScanBatch:
         """What the last scan added since the previous call (its row, new keyframes, new and
@@ -260,7 +282,8 @@ class LaserMapping(OdometryFusion):
         queue = list(self.loops.book.queued)
         queued = tuple(id(f) for f in queue)
         batch = ScanBatch(row, new_kfs, g.factors[w.factors:], w.factors, removed,
-                          {"loops_accepted": self.loops_accepted, "loops_rejected": self.loops_rejected},
+                          {"loops_accepted": self.loops_accepted, "loops_rejected": self.loops_rejected,
+                           "place_range": self.places.max_range},
                           queue if queued != w.queued else None)
         self._written = _Written(len(self.keyframes), len(g.factors), len(g.removed), queued)
         return batch
@@ -280,6 +303,10 @@ class LaserMapping(OdometryFusion):
         self.keyframes = [_KeyframeRecord(k.key, make_scan_points(k.points, laser.normal_neighbours,
                                                                   laser.normal_radius), k.odom.copy())
                           for k in kfs]
+        self.places.max_range = float(stored.meta.get("place_range", self.places.max_range))
+        if self.config.place.enabled:
+            for r in self.keyframes:
+                self.places.add(self.places.describe(r.scan.points))
         last = stored.scans[-1]
         self.frontend.restore([(k.key, k.stamp, k.local_pose, k.points) for k in kfs],
                               keys[-1] + 1, last.local_pose, last.odom)
