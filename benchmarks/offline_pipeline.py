@@ -59,7 +59,8 @@ print(f"  loops: accepted {rep['accepted']}, in graph {rep['in_graph']}, precisi
       f"global searches {rep['global_searches']} ({rep['global_accepted']} accepted)")
 print(f"  place recognition: {rep.get('places', 0)} hypotheses, {rep.get('place_agreed', 0)} the graph agreed with, "
       f"{rep.get('place_excluded', 0)} excluded by the marginal, {rep.get('place_verified', 0)} verified "
-      f"({rep.get('place_beyond', 0)} beyond the gate), {rep.get('place_accepted', 0)} matched")
+      f"({rep.get('place_beyond', 0)} beyond the gate; {rep.get('place_unconfirmed', 0)} beyond it left unconfirmed), "
+      f"{rep.get('place_accepted', 0)} matched")
 print("  verification time by kind (s): " + ", ".join(f"{k} {v / 1e3:.1f}" for k, v in book.verify_ms.items()))
 for name in ("place", "loop", "backend"):
     ms = np.asarray(getattr(book, f"{name}_ms", []) or [0.0])

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy import fft   # numpy's float32 FFTs are 5x slower than scipy's
 
 __all__ = ["PlaceConfig", "PlaceDescriptor", "PlaceMatch", "PlaceRecognizer", "describe_place"]
 
@@ -121,7 +122,8 @@ class PlaceRecognizer:
         c = self.config
         self._max_range = float(value)
         R = ring_count(c, self._max_range)
-        self._grids = np.zeros((0, R, c.sectors), np.float32)
+        # stored as bytes (occupancy in 1/255 steps): 2.4 kB per keyframe at 40 rings
+        self._grids = np.zeros((0, R, c.sectors), np.uint8)
         self._masks = np.zeros((0, c.sectors), bool)
         self._keys = np.zeros((0, R), np.float32)
 
@@ -138,7 +140,8 @@ class PlaceRecognizer:
             self._grids = np.resize(self._grids, (cap,) + self._grids.shape[1:])
             self._masks = np.resize(self._masks, (cap,) + self._masks.shape[1:])
             self._keys = np.resize(self._keys, (cap,) + self._keys.shape[1:])
-        self._grids[self._n], self._masks[self._n], self._keys[self._n] = d.grid, d.mask, d.key
+        self._grids[self._n] = np.rint(d.grid * 255.0).astype(np.uint8)
+        self._masks[self._n], self._keys[self._n] = d.mask, d.key
         self._n += 1
         return self._n - 1
 
@@ -179,16 +182,16 @@ class PlaceRecognizer:
         turned by shifts[t] sectors with row rows[i] (the query's sector s against the row's
         sector s + shift), over the sectors both see."""
         S = self.config.sectors
-        G = self._grids[rows]                         # (K, R, S)
+        G = self._grids[rows].astype(np.float32) * np.float32(1.0 / 255.0)   # (K, R, S)
         M = self._masks[rows].astype(np.float32)      # (K, S)
         q, qm = d.grid, d.mask.astype(np.float32)
         # Circular cross-correlation along sectors: corr[t] = sum_s a[s] b[s + t].
-        fq, fqm, fqn = np.fft.rfft(q, axis=-1), np.fft.rfft(qm), np.fft.rfft((q * q).sum(axis=0))
-        fG, fM, fGn = np.fft.rfft(G, axis=-1), np.fft.rfft(M, axis=-1), np.fft.rfft((G * G).sum(axis=1), axis=-1)
-        dot = np.fft.irfft((np.conj(fq)[None] * fG).sum(axis=1), n=S, axis=-1)    # (K, S)
-        nq = np.fft.irfft(np.conj(fqn)[None] * fM, n=S, axis=-1)                  # |q|^2 where the row sees
-        ng = np.fft.irfft(np.conj(fqm)[None] * fGn, n=S, axis=-1)                 # |G|^2 where the query sees
-        both = np.fft.irfft(np.conj(fqm)[None] * fM, n=S, axis=-1)
+        fq, fqm, fqn = fft.rfft(q, axis=-1), fft.rfft(qm), fft.rfft((q * q).sum(axis=0))
+        fG, fM, fGn = fft.rfft(G, axis=-1), fft.rfft(M, axis=-1), fft.rfft((G * G).sum(axis=1), axis=-1)
+        dot = fft.irfft((np.conj(fq)[None] * fG).sum(axis=1), n=S, axis=-1)    # (K, S)
+        nq = fft.irfft(np.conj(fqn)[None] * fM, n=S, axis=-1)                  # |q|^2 where the row sees
+        ng = fft.irfft(np.conj(fqm)[None] * fGn, n=S, axis=-1)                 # |G|^2 where the query sees
+        both = fft.irfft(np.conj(fqm)[None] * fM, n=S, axis=-1)
         sims = dot / np.sqrt(np.maximum(nq * ng, 1e-12))
         overlaps = both / max(float(qm.sum()), 1.0)
         return np.clip(sims, 0.0, 1.0), np.arange(S), overlaps
