@@ -1,6 +1,6 @@
 """The drift benchmark: can the loop closer alone rebuild a map whose local links are biased?
 
-    .venv/bin/python benchmarks/bench_drift.py [intel fr079] [--seconds N] [--yaw-deg-per-m 1.0]
+    .venv/bin/python benchmarks/bench_drift.py [intel fr079 building] [--seconds N] [--yaw-deg-per-m 1.0]
         [--scale 1.02] [--config JSON] [--json out.json]
 
 Each log runs twice through the transport-free pipeline (evaluation/drift.py): clean, then with
@@ -10,6 +10,12 @@ runs and their ratio (target: corrupted within 2x of clean), the loops accepted,
 precision as the README counts it (held by the final solution within 20 cm and 1 deg) and
 against the clean run's final keyframe poses (the same keyframes: the frontend is untouched),
 and the time per keyframe of place recognition and of the loop search.
+
+``building``: the simulated ring building of tests/sim2d.py (one ~160 m loop through plain
+corridors back into a furnished hall), its links corrupted by 0.62x the yaw bias (0.62 deg/m
+by default: ~35 m and ~90 deg of drift on the return) and the scale, its odometry 5 % long:
+how far off the graph held the return, how far after the loops, and the loops against the
+simulation's truth.
 """
 import argparse
 import json
@@ -50,6 +56,42 @@ def summary(run, reference=None) -> dict:
     return out
 
 
+def building(yaw_deg_per_m: float, scale: float, config: PipelineConfig) -> dict:
+    """The simulated ring building (tests/sim2d.py): plain corridors, one furnished hall, one
+    loop of ~160 m back into the hall; odometry 5 % long, the graph's links corrupted."""
+    import time
+
+    from evaluation.drift import corrupt
+    from pipelines.mapping2d import LaserMapping
+    from proto.se2 import between
+    from tests.sim2d import drive_scans, ring_building, ring_drive
+
+    walls, truth = ring_building(), ring_drive()
+    pipe = LaserMapping("building", config)
+    corrupt(pipe, Drift(float(np.radians(yaw_deg_per_m)), scale))
+    online, kf_truth = [], {}
+    t, c = time.perf_counter(), time.process_time()
+    for i, (stamp, points, odom) in enumerate(drive_scans(walls, truth, odom_scale=1.05)):
+        out = pipe.add_scan(stamp, points, odom)
+        online.append(out.pose)
+        if out.keyframe is not None:
+            kf_truth[out.keyframe] = truth[i]
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    online = np.array(online)
+    half = len(truth) // 2
+    back = half + int(np.argmax((truth[half:, 0] > 2.0) & (truth[half:, 1] < 2.0)))   # into the last corridor
+    drift = between(between(online[0], online[back]), between(truth[0], truth[back]))
+    _, est = pipe.trajectory()
+    end = len(truth) - 1 - int(8.0 / 0.2)   # the start's place, passed again
+    err = between(between(est[0], est[end]), between(truth[0], truth[end]))
+    rep = pipe.loop_report()
+    return {"scans": len(truth), "keyframes": len(pipe.graph), "drift_at_return_m": float(np.hypot(*drift[:2])),
+            "drift_at_return_deg": float(np.degrees(drift[2])), "final_error_m": float(np.hypot(*err[:2])),
+            "final_error_deg": float(np.degrees(err[2])), "loops_in_graph": rep["in_graph"],
+            "truth": loop_truth(pipe, kf_truth, theta=np.radians(1.5)), "wall_s": wall, "cpu_s": cpu,
+            "report": {k: v for k, v in rep.items() if isinstance(v, (int, float)) or v is None}}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("logs", nargs="*", default=["intel", "fr079"])
@@ -63,7 +105,15 @@ def main():
     config = PipelineConfig(**json.loads(args.config))
     drift = Drift(float(np.radians(args.yaw_deg_per_m)), args.scale)
     results = {}
-    for name in args.logs:
+    if "building" in args.logs:
+        b = results["building"] = building(args.yaw_deg_per_m * 0.62, args.scale, config)
+        t = b["truth"]
+        print(f"building ({b['scans']} scans, {b['keyframes']} keyframes; drift {0.62 * args.yaw_deg_per_m:.2f} deg/m, "
+              f"scale {args.scale}, odometry 5 % long): the graph held the return {b['drift_at_return_m']:.1f} m, "
+              f"{b['drift_at_return_deg']:.1f} deg off; after the loops {b['final_error_m']:.3f} m, "
+              f"{b['final_error_deg']:.2f} deg; loops in graph {b['loops_in_graph']}, true {t['true']} of {t['loops']} "
+              f"(20 cm, 1.5 deg); wall {b['wall_s']:.0f} s, cpu {b['cpu_s']:.0f} s")
+    for name in [n for n in args.logs if n != "building"]:
         log = read_carmen(DATA / f"{name}.clf.bz2", max_seconds=args.seconds)
         rel = load_relations(DATA / f"{name}.relations")
         res = {}

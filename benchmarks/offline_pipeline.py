@@ -61,7 +61,7 @@ print(f"  place recognition: {rep.get('places', 0)} hypotheses, {rep.get('place_
       f"{rep.get('place_excluded', 0)} excluded by the marginal, {rep.get('place_verified', 0)} verified "
       f"({rep.get('place_beyond', 0)} beyond the gate; {rep.get('place_unconfirmed', 0)} beyond it left unconfirmed), "
       f"{rep.get('place_accepted', 0)} matched")
-print("  verification time by kind (s): " + ", ".join(f"{k} {v / 1e3:.1f}" for k, v in book.verify_ms.items()))
+print("  verification time by kind (s): " + ", ".join(f"{k} {v / 1e3:.1f}" for k, v in getattr(book, "verify_ms", {}).items()))
 for name in ("place", "loop", "backend"):
     ms = np.asarray(getattr(book, f"{name}_ms", []) or [0.0])
     print(f"  {name} ms per keyframe: median {np.median(ms):.2f}, p99 {np.percentile(ms, 99):.2f}, "
