@@ -54,6 +54,7 @@ def test_a_failed_graph_update_leaves_the_robot_as_before_that_scan(intel_head):
     d = np.hypot(*(p1[:, :2] - p2[:, :2]).T)
     assert d.max() < 0.005                               # a rebuilt graph: the same optimum
     assert len(broken.graph) == len(clean.graph) and len(broken.keyframes) == len(clean.keyframes)
+    assert len(broken.places) == len(clean.places) == len(clean.keyframes)   # its place forgotten too
     assert [f.kind for f in broken.graph.factors] == [f.kind for f in clean.graph.factors]
 
 
