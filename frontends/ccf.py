@@ -48,7 +48,9 @@ class CCFConfig(BaseModel):
     min_correlation: float = Field(0.2, ge=0, le=1, description="normalized correlation peak below this: no match")
     inlier_distance: float = Field(0.1, gt=0, description="point-to-segment distance counted as inlier (m)")
     min_inlier_ratio: float = Field(0.45, ge=0, le=1, description="share of the scan's points the pose must explain")
-    noise: MatchNoise = MatchNoise()
+    # The residual model on the peaks' own line-fit covariance; effective_points fitted on
+    # Intel's relation pairs (benchmarks/bench_covariance.py --calibrate intel).
+    noise: MatchNoise = MatchNoise(model="residual", effective_points=3.25)
     lines: LineConfig = LineConfig()
 
 

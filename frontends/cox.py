@@ -38,9 +38,10 @@ class CoxConfig(BaseModel):
     tolerance_theta: float = Field(2e-5, gt=0)
     min_points: int = Field(20, ge=3, description="fewer used assignments: failed match")
     min_segments: int = Field(2, ge=1, description="fewer reference segments: failed match")
-    # As in ICPConfig: neighbouring residuals are correlated on real scans, so the
-    # match counts as this many independent residuals (calibrated on real data).
-    noise: MatchNoise = MatchNoise()
+    # The residual model: Cox's own roughness (its segments' line-fit noise) carries the fit on
+    # Intel to FR079 worse (NEES mean 12.4 there against 7.1). effective_points fitted on
+    # Intel's relation pairs (benchmarks/bench_covariance.py --calibrate intel).
+    noise: MatchNoise = MatchNoise(model="residual", effective_points=2.75)
     free_sigma: float = Field(0.05, gt=0, description="a direction the residuals pin down worse than this "
                               "(bare 1-sigma, m; heading times the scan's radius) keeps the guess")
     reference_noise: bool = Field(True, description="add the reference segments' fit noise to the covariance")
@@ -157,7 +158,7 @@ class ExtendedCox:
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
                 m = len(r)
-                info = cfg.noise.scale(m) * max(float(r @ r) / m * self._consistency, 1e-6)
+                info = cfg.noise.variance(max(float(r @ r) / m * self._consistency, 1e-6), m, noise2)
                 off = pose - start
                 off[2] = wrap(off[2])
                 H = H / info + prior_info
@@ -165,7 +166,7 @@ class ExtendedCox:
             try:
                 # The residuals once aligned, the line fits' noise while still misaligned.
                 level = min(noise2, float(r @ r) / len(r) * self._consistency)
-                delta = -self._step(H, g, level, q_local, prior_info is None)
+                delta = -self._step(H, g, level, noise2, q_local, prior_info is None)
             except np.linalg.LinAlgError:
                 break
             # A trust region: no step longer than half the gate, so a few far
@@ -186,14 +187,15 @@ class ExtendedCox:
         H = J.T @ J
         # The kept residuals are the smaller ones: scale their variance back to the whole.
         sigma2 = float(r @ r) / max(m - 3.0, 1.0) * self._consistency
-        cov = hessian_covariance(H, sigma2, m, cfg.noise)
+        # The scan's roughness: its own line fits' noise.
+        cov = hessian_covariance(H, sigma2, m, cfg.noise, noise2)
         if cfg.reference_noise and np.all(np.abs(cov) < 1e2):
             cov = cov + self._reference_term(reference, H, J, seg, q)
         cov = tangent_covariance(cov, pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 
-    def _step(self, H, g, noise2: float, q_local, truncate: bool):
+    def _step(self, H, g, noise2: float, roughness2: float, q_local, truncate: bool):
         """Gauss-Newton step, none along a translation the scan leaves open (a corridor's length).
 
         There the assignments at the segments' ends decide the step, so the pose
@@ -205,7 +207,7 @@ class ExtendedCox:
         # Translation information once the heading is solved for (Schur complement).
         Htt = H[:2, :2] - np.outer(H[:2, 2], H[2, :2]) / max(H[2, 2], 1e-12)
         # In the units of the reported covariance, so "open" means what the covariance says.
-        sigma2 = noise2 * self.config.noise.scale(len(q_local))
+        sigma2 = self.config.noise.variance(noise2, len(q_local), roughness2)
         # The weaker eigenvalue in closed form first: most scans have no open direction.
         half = 0.5 * (Htt[0, 0] + Htt[1, 1])
         weakest = half - np.hypot(0.5 * (Htt[0, 0] - Htt[1, 1]), Htt[0, 1])

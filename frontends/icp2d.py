@@ -2,8 +2,9 @@
 
 Gauss-Newton on (x, y, theta) with a shrinking correspondence distance and
 Huber weights. The covariance comes from the match itself: the Hessian of the
-point-to-line residuals scaled by their observed variance, so a corridor gives a
-large variance along the corridor and a cluttered room a small one.
+point-to-line residuals gives its shape (a corridor gives a large variance along
+the corridor, a cluttered room a small one), the noise model its size (from the
+residuals and the scan's own roughness, frontends/matching.py MatchNoise).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from frontends.matching import (MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate,
+                                scan_roughness, tangent_covariance)
 from frontends.scan2d import ScanPoints, make_scan_points
 from proto.se2 import rotate_vectors, transform_points, wrap
 
@@ -29,9 +31,11 @@ class ICPConfig(BaseModel):
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    # 3.5 effective points: NEES 1.65 on Intel's, 5.97 on FR079's relation pairs
-    # (benchmarks/bench_matchers_real.py); the error does not shrink with the beam count.
-    noise: MatchNoise = MatchNoise(effective_points=3.5)
+    # The roughness model (frontends/matching.py MatchNoise); effective_points fitted on Intel's
+    # relation pairs (95 % inside the 95 % ellipsoid; benchmarks/bench_covariance.py --calibrate intel).
+    # On FR079's, out of sample: NEES mean 5.7, 89.6 % inside the 99 % ellipsoid (the residual
+    # model fitted the same way: 8.7, 78 %).
+    noise: MatchNoise = MatchNoise(effective_points=1.55)
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,7 @@ class PointToLineICP:
         self.config = config or ICPConfig()
         self.normal_neighbours = normal_neighbours
         self.normal_radius = normal_radius
+        self._last_roughness: tuple[np.ndarray, float] | None = None
 
     def describe(self, points: np.ndarray) -> ScanPoints:
         return make_scan_points(points, self.normal_neighbours, self.normal_radius)
@@ -82,6 +87,7 @@ class PointToLineICP:
         pw = np.ones(n) if point_weights is None else np.asarray(point_weights, float)
         converged = False
         it = 0
+        rough = self.roughness(points) if cfg.noise.needs_roughness else None
         # Coarse-to-fine gates: iterate at a gate until the update is small, then
         # tighten; a good guess needs a few iterations per level, not a fixed count.
         levels = list(np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels))
@@ -97,7 +103,7 @@ class PointToLineICP:
             g = (J * w[:, None]).T @ r
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
-                info = cfg.noise.scale(w.sum()) * max(float((w * r * r).sum() / w.sum()), 1e-6)
+                info = cfg.noise.variance(max(float((w * r * r).sum() / w.sum()), 1e-6), w.sum(), rough)
                 off = pose - start
                 off[2] = wrap(off[2])
                 H = H / info + prior_info
@@ -132,10 +138,20 @@ class PointToLineICP:
             return failed_match(pose, n, self.name, m, it)
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise),
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise, rough),
                                  pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
+
+    def roughness(self, points: np.ndarray) -> float:
+        """The scan's roughness on the neighbourhoods its normals would be fitted on (kept for
+        the last scan: the frontend's retries and the loop verifier match one scan again)."""
+        last = self._last_roughness
+        if last is not None and last[0] is points:
+            return last[1]
+        value = scan_roughness(points, self.normal_neighbours, self.normal_radius)
+        self._last_roughness = (points, value)
+        return value
 
     def _linearize(self, ref: Reference, points, pose, gate, pw):
         c, s = np.cos(pose[2]), np.sin(pose[2])

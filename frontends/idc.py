@@ -32,7 +32,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from frontends.matching import (MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate,
+                                scan_roughness, tangent_covariance)
 from frontends.reduce import ReducedScan, reduce_points
 from frontends.scan2d import estimate_normals
 from proto.se2 import transform_points, wrap
@@ -59,9 +60,11 @@ class IDCConfig(BaseModel):
     covariance_model: Literal["projected", "point"] = "projected"
     normal_neighbours: int = Field(7, ge=3, description="line fit for the covariance's normals")
     normal_radius: float = Field(0.5, gt=0)
-    # 5 effective points: NEES 1.56 on Intel's, 3.29 on FR079's relation pairs
-    # (benchmarks/bench_matchers_real.py); 4 left Intel's at 1.31, too cautious.
-    noise: MatchNoise = MatchNoise(effective_points=5.0)
+    # The roughness model (as ICP): the residual model's covariance halves with 4x the beams on
+    # the same simulated walls (tests/test_covariance_model.py), on the real logs both carry
+    # a fit on Intel to FR079 alike (NEES mean 4.7). effective_points fitted on Intel's
+    # relation pairs (benchmarks/bench_covariance.py --calibrate intel).
+    noise: MatchNoise = MatchNoise(effective_points=1.4)
 
 
 @dataclass(frozen=True)
@@ -160,6 +163,8 @@ class ExtendedIDC:
         cur = self.describe(pts).points
         if len(cur) < cfg.min_points or len(reference) < cfg.min_points:
             return failed_match(guess, n, self.name)
+        # The scan's roughness on its own points (before the reduction), for the noise model.
+        rough = scan_roughness(pts, cfg.normal_neighbours, cfg.normal_radius) if cfg.noise.needs_roughness else None
         prior_info = None
         if prior_covariance is not None:
             try:
@@ -195,7 +200,7 @@ class ExtendedIDC:
                 H, g, info = _point_equations(rot[ok_cp], e_cp[ok_cp], cfg.huber)
             if prior_info is not None:
                 # In the units of the final covariance, as PointToLineICP does.
-                scale = info * cfg.noise.scale(ok_cp.sum())
+                scale = cfg.noise.variance(info, ok_cp.sum(), rough)
                 off = pose - guess
                 off[2] = wrap(off[2])
                 H, g = H / scale + prior_info, g / scale + prior_info @ off
@@ -242,9 +247,9 @@ class ExtendedIDC:
         # Converged: the last linearization is the final pose's to a step below
         # the tolerance, so the covariance need not query the reference again.
         last = (rot, e_cp, nrm, ok_cp, v_cp) if converged else None
-        return self._result(reference, cur, pose, n, it, converged, last)
+        return self._result(reference, cur, pose, n, it, converged, last, rough)
 
-    def _result(self, reference, cur, pose, n, it, converged, last=None) -> MatchResult:
+    def _result(self, reference, cur, pose, n, it, converged, last=None, rough=None) -> MatchResult:
         cfg = self.config
         if last is None:
             c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -274,7 +279,7 @@ class ExtendedIDC:
             wp = _huber(np.sqrt(d2), cfg.huber)
             H, _, _ = _point_equations(rot, np.zeros_like(rot), cfg.huber, wp)
             sigma2 = float((wp * d2).sum() / max(2.0 * wp.sum() - 3.0, 1.0))
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise), pose[2], cfg.noise.floor)
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise, rough), pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose.copy(), cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
 

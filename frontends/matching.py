@@ -14,10 +14,12 @@ it is the noise model of the factor reference -> scan as it stands.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from typing import Any, Literal, Protocol, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+from scipy.special import gammaincinv
 
 from proto.se2 import tangent_to_world
 
@@ -25,28 +27,96 @@ from proto.se2 import tangent_to_world
 UNINFORMATIVE = np.diag([1e2, 1e2, 1e1])
 
 
+# A SICK LMS/PLS as the CARMEN logs write it: ranges in whole centimetres.
+SICK_RANGE_QUANTUM = 0.01
+
+
 class MatchNoise(BaseModel):
     """A range finder's error model, as a match covariance sees it (every matcher has one).
 
-    A real laser's residuals are not independent (a wall's texture, range bias
-    with incidence, the reference's own noise): on ground-truth relations the
-    bare sigma2 H^-1 is 50-300x overconfident, so a match counts as
-    ``effective_points`` independent residuals at most; the Hessian still gives
-    the shape (a corridor stays long). ``floor`` is what no match beats.
-    Calibrated on the Intel and FR079 relations (tests/test_matchers_realdata.py).
+    The covariance is the fit's H^-1 (its shape: a corridor stays long) times one variance:
+
+    * ``model="roughness"`` (default): ``max(sigma2, 2 rho2) + 2 rho2 * count / effective_points``.
+      ``sigma2`` is the fit's residual variance, ``rho2`` the scan's own roughness (the median
+      across-line variance of its points about the lines through their neighbours: range
+      noise, surface texture and clutter at the scale of the normals, ``scan_roughness``),
+      twice for the two scans of a match. The first term is the statistics of independent
+      residuals (what a simulated laser has). The second is what a real match carries beyond
+      them: errors no count of beams averages away (a wall seen from two places is not
+      seen the same), which the residuals do not show (on the Intel and FR079 relations the
+      residuals' own correlation explains 2-4x of the 50-300x by which sigma2 H^-1 is too
+      small, benchmarks/bench_covariance.py). They are counted as ``effective_points``
+      independent errors of the scan's roughness, whatever its beam count: ``count`` (the
+      fit's residual weight) cancels the H^-1 ~ 1/count, so 360 beams are not trusted twice
+      as much as 180 on the same walls.
+    * ``model="residual"`` (the model before): ``sigma2 * max(1, count / effective_points)``.
+
+    ``effective_points`` is the one number the scans cannot give; it is fitted on one log's
+    ground-truth relations and checked on the other's (``bench_covariance.py --calibrate``).
+    ``None``: independent residuals only (a simulated laser). ``range_quantum`` q bounds rho2
+    from below by the quantization's own variance q^2 / 12 (a wall whose ranges round to the
+    same centimetre looks smoother than the sensor is). ``floor`` is added in the scan's
+    tangent; here only a numerical guard (1 mm, 0.006 deg): an absolute floor the size of a
+    match's error (the earlier 5 mm, 0.1 deg) carries much of a smooth log's covariance
+    and none of a rough one's, which made the fit on Intel overconfident on FR079
+    (mean NEES 9.1 instead of 7.2 there, bench_covariance.py).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    model: Literal["roughness", "residual"] = "roughness"
     effective_points: float | None = Field(4.0, gt=0, description="None: independent residuals")
-    floor: tuple[float, float, float] = Field((2.5e-5, 2.5e-5, 3e-6), description="x, y (m^2), theta (rad^2)")
+    range_quantum: float = Field(SICK_RANGE_QUANTUM, ge=0, description="m: the sensor's range resolution")
+    floor: tuple[float, float, float] = Field((1e-6, 1e-6, 1e-8), description="x, y (m^2), theta (rad^2)")
 
     def scale(self, count: float) -> float:
-        """How much wider than the bare sigma2 H^-1 a fit of ``count`` residuals is."""
+        """The residual model's widening of the bare sigma2 H^-1 for a fit of ``count`` residuals."""
         return 1.0 if self.effective_points is None else max(1.0, count / self.effective_points)
+
+    @property
+    def needs_roughness(self) -> bool:
+        return self.model == "roughness"
+
+    def variance(self, sigma2: float, count: float, roughness2: float | None = None) -> float:
+        """The variance that multiplies H^-1 (see the class): from the fit's residual variance,
+        its residual weight and the scan's roughness (None or NaN: the residual model)."""
+        sigma2 = max(float(sigma2), 1e-8)
+        if self.model == "residual" or roughness2 is None or not np.isfinite(roughness2):
+            return sigma2 * self.scale(count)
+        rho2 = 2.0 * max(float(roughness2), self.range_quantum ** 2 / 12.0)
+        core = max(sigma2, rho2)
+        return core if self.effective_points is None else core + rho2 * count / self.effective_points
 
 
 # A simulated range finder: independent Gaussian range noise and nothing else.
-IDEAL_SENSOR = MatchNoise(effective_points=None, floor=(0.0, 0.0, 0.0))
+IDEAL_SENSOR = MatchNoise(effective_points=None, range_quantum=0.0, floor=(0.0, 0.0, 0.0))
+
+
+def _chi2_median(dof: int) -> float:
+    return float(2.0 * gammaincinv(dof / 2.0, 0.5))
+
+
+def scan_roughness(points: np.ndarray, neighbours: int = 7, radius: float = 0.5) -> float:
+    """A scan's roughness (m^2): the median across-line variance of its points about the line
+    through their ``neighbours`` nearest (all within ``radius``; the neighbourhoods the
+    normals are fitted on), scaled so that Gaussian noise across a straight wall gives its
+    variance (the smallest scatter eigenvalue of k points about their line is sigma2 chi2(k-2) / k).
+    The median keeps corners and clutter from ruling it. NaN when fewer than 10 neighbourhoods."""
+    points = np.asarray(points, float).reshape(-1, 2)
+    k = int(neighbours)
+    if len(points) < max(k, 10) or k < 3:
+        return float("nan")
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius)
+    full = np.isfinite(dist[:, -1])
+    if full.sum() < 10:
+        return float("nan")
+    nb = points[idx[full]]
+    d = nb - nb.mean(axis=1, keepdims=True)
+    sxx = (d[..., 0] ** 2).mean(1)
+    syy = (d[..., 1] ** 2).mean(1)
+    sxy = (d[..., 0] * d[..., 1]).mean(1)
+    tr, det = sxx + syy, sxx * syy - sxy * sxy
+    lmin = tr / 2 - np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+    return float(np.median(lmin)) * k / _chi2_median(k - 2)
 
 
 @dataclass(frozen=True)
@@ -106,14 +176,14 @@ def tangent_covariance(cov_world: np.ndarray, theta: float, floor) -> np.ndarray
     return 0.5 * (cov + cov.T)
 
 
-def hessian_covariance(H: np.ndarray, sigma2: float, count: float, noise: MatchNoise) -> np.ndarray:
-    """World-additive covariance of a least-squares fit: sigma2 H^-1, widened by the noise model.
-
-    An H that cannot be inverted gives the uninformative covariance.
+def hessian_covariance(H: np.ndarray, sigma2: float, count: float, noise: MatchNoise,
+                       roughness2: float | None = None) -> np.ndarray:
+    """World-additive covariance of a least-squares fit: H^-1 times the noise model's variance
+    (MatchNoise.variance: from the residual variance sigma2, the residual weight count and
+    the scan's roughness). An H that cannot be inverted gives the uninformative covariance.
     """
-    scale = noise.scale(count)
     try:
-        cov = max(sigma2, 1e-8) * np.linalg.inv(H) * scale
+        cov = np.linalg.inv(H) * noise.variance(sigma2, count, roughness2)
     except np.linalg.LinAlgError:
         return UNINFORMATIVE.copy()
     if not np.all(np.isfinite(cov)):
