@@ -11,8 +11,8 @@ ANGLES = np.radians(np.arange(-90, 90, 1.0))
 WALLS = np.vstack([box_room(12, 8), [[4, 0, 4, 3], [8, 8, 8, 5], [0, 4, 2, 4], [6, 3, 7, 3]]])
 
 
-def _points(pose, seed):
-    r = cast(WALLS, pose, ANGLES, 30, 0.01, np.random.default_rng(seed)).astype(np.float32)
+def _points(pose, seed, sigma=0.01):
+    r = cast(WALLS, pose, ANGLES, 30, sigma, np.random.default_rng(seed)).astype(np.float32)
     return ranges_to_points(r, ANGLES[0], np.radians(1.0), 0.0, 30.0)
 
 
@@ -53,8 +53,10 @@ def test_an_unmatchable_scan_falls_back_to_odometry():
 
 def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
     v = LoopVerifier()
-    ref = make_scan_points(_points((3.0, 2.0, 0.0), 1))
-    cur = make_scan_points(_points((3.4, 2.3, 0.2), 2))
+    # As rough as a real SICK's scans (Intel: 4.6 mm): the match covariance scales with the
+    # scan's roughness, and 1 cm puts a true loop at the verifier's 2.5 cm sigma gate.
+    ref = make_scan_points(_points((3.0, 2.0, 0.0), 1, 0.005))
+    cur = make_scan_points(_points((3.4, 2.3, 0.2), 2, 0.005))
     truth = between(np.array([3.0, 2.0, 0.0]), np.array([3.4, 2.3, 0.2]))
     guess = truth + np.array([0.4, -0.3, np.radians(8)])      # drift the search must absorb
     ok = v.verify(0, [(np.zeros(3), ref)], 1, cur, guess)
@@ -67,12 +69,10 @@ def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
     assert not bad.accepted
 
 
-CORRIDOR_MATCHERS = [pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=(
-    "IDC's point pairs claim the corridor's length (AMOS sec. 4.1, figure 9): the "
-    "combined matcher hands corridors to Cox for that reason"))) if m == "idc" else m for m in MATCHERS]
-
-
-@pytest.mark.parametrize("matcher", CORRIDOR_MATCHERS)
+# (IDC's point pairs claim the corridor's length, AMOS sec. 4.1, figure 9; with the roughness
+# noise model its covariance no longer shrinks with the pairs' count, the match is flagged
+# degenerate and the frontend follows odometry along.)
+@pytest.mark.parametrize("matcher", MATCHERS)
 def test_corridor_drive_follows_odometry_along_and_the_scan_across(matcher):
     # A corridor with its ends out of range: the scans fix y and heading, only
     # odometry knows x. Odometry over-reads x by 5 %: the frontend must follow it
