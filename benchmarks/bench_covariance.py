@@ -9,13 +9,17 @@ scale (MatchNoise.effective_points) is fitted on each log in turn (95 % of its e
 inside its 95 % ellipsoid there: evaluation/pairs.py ``calibrate``) and the fit is evaluated on every log: in sample on the log it was fitted
 on, out of sample on the other. The matcher's defaults are evaluated too. Reported: the
 NEES mean (3 = honest), the shares inside the 95 % / 99 % chi-square ellipsoids (0.95 /
-0.99 = honest), the median errors. ``combined`` is not fitted on its own: it uses the
-cox and idc fits of the same log.
+0.99 = honest), the median errors. The model fitted is each matcher's own, except ICP's:
+the roughness model (ROUGHNESS_NOISE; ICPConfig's default stays the residual model for the
+loop closer), or --model for all. ``combined`` is not fitted on its own: it uses the cox
+and idc fits of the same log.
 
 Simulation (tests/sim2d.py): the AMOS room with independent Gaussian range noise of a
 known sigma, for three lasers (180 beams at 1 deg, 720 at 0.5 deg, a short-range 682-beam
 240-deg one), every matcher with the simulator's noise model (IDEAL_SENSOR: independent
-residuals, no systematic error): its NEES must be 3 there too.
+residuals, no systematic error): its NEES must be 3 there too; beside it the real-laser
+model (what is fitted above), whose NEES is far below 3 there (the simulator has none of
+the errors it adds) and whose sigma should not shrink with the beam count.
 
 ``--calibrate LOG`` prints only the fitted effective_points per matcher on LOG (what the
 defaults in the matchers' configs come from).
@@ -35,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 from evaluation.pairs import calibrate, evaluate_matcher, nees_summary, relation_pairs  # noqa: E402
 from evaluation.relations import load_relations  # noqa: E402
 from formats.carmen import read_carmen  # noqa: E402
+from frontends.icp2d import ROUGHNESS_NOISE  # noqa: E402
 from frontends.laser2d import MATCHERS, Laser2DConfig, ideal_sensor, make_matcher  # noqa: E402
 from proto.se2 import compose, tangent_error  # noqa: E402
 from tests.sim2d import AMOS_REFERENCE, AMOS_TRUTH, box_room, scan_points  # noqa: E402
@@ -43,19 +48,26 @@ DATA = ROOT.parent / "shared" / "data" / "carmen"
 FITTED = ("icp", "cox", "ccf", "idc")     # matchers with their own noise model
 
 
-def config_with(name: str, points: dict[str, float], model: str | None) -> Laser2DConfig:
-    """Laser2DConfig for matcher ``name`` with effective_points per noise model (and the model)."""
+# The noise model fitted per matcher unless --model says otherwise: each one's default, but ICP's
+# roughness model (ICPConfig's default is the residual model, for the loop closer: frontends/icp2d.py).
+FIT_NOISE = {"icp": ROUGHNESS_NOISE}
+
+
+def config_with(name: str, points: dict[str, float], model: str | None, defaults: bool = False) -> Laser2DConfig:
+    """Laser2DConfig for matcher ``name`` with effective_points per noise model (and the model);
+    ``defaults``: the configs as they are."""
     cfg = Laser2DConfig(matcher=name)
+    if defaults and model is None:
+        return cfg
     update = {}
     for part in FITTED:
-        noise = getattr(cfg, part).noise
+        noise = getattr(cfg, part).noise if defaults else FIT_NOISE.get(part, getattr(cfg, part).noise)
         changes = {}
         if part in points:
             changes["effective_points"] = points[part]
         if model is not None:
             changes["model"] = model
-        if changes:
-            update[part] = getattr(cfg, part).model_copy(update={"noise": noise.model_copy(update=changes)})
+        update[part] = getattr(cfg, part).model_copy(update={"noise": noise.model_copy(update=changes)})
     return cfg.model_copy(update=update)
 
 
@@ -65,7 +77,7 @@ def load_pairs(log: str, seconds: float | None):
 
 
 def fit(name: str, pairs, model: str | None) -> float:
-    start = getattr(Laser2DConfig(), name).noise.effective_points or 4.0
+    start = FIT_NOISE.get(name, getattr(Laser2DConfig(), name).noise).effective_points or 4.0
     n, _ = calibrate(lambda n: make_matcher(name, config_with(name, {name: n}, model)), pairs, start)
     return n
 
@@ -81,7 +93,7 @@ def real_rows(logs, matchers, seconds, model):
     rows = []
     for name in matchers:
         for log in logs:
-            cfg = config_with(name, {}, model)
+            cfg = config_with(name, {}, model, defaults=True)
             s = nees_summary(evaluate_matcher(make_matcher(name, cfg), pairs[log]))
             rows.append((name, "defaults", log, "-", _points(name, cfg), s))
         for cal in logs:
@@ -95,8 +107,10 @@ def real_rows(logs, matchers, seconds, model):
 
 def _points(name: str, cfg: Laser2DConfig) -> str:
     if name == "combined":
-        return f"cox {cfg.cox.noise.effective_points:.3g}, idc {cfg.idc.noise.effective_points:.3g}"
-    return f"{getattr(cfg, name).noise.effective_points:.3g}"
+        return f"cox {cfg.cox.noise.effective_points:.3g} {cfg.cox.noise.model}, " \
+               f"idc {cfg.idc.noise.effective_points:.3g} {cfg.idc.noise.model}"
+    noise = getattr(cfg, name).noise
+    return f"{noise.effective_points:.3g} {noise.model}"
 
 
 # Simulated lasers in the AMOS room: (label, beam angles, max range, range sigma).
@@ -117,7 +131,7 @@ def sim_rows(matchers, n_pairs: int, seed: int = 0):
                   scan_points(walls, cur, angles, max_range, sigma, rng)) for _ in range(n_pairs)]
         for name in matchers:
             for noise_label, cfg in (("ideal sensor", ideal_sensor(Laser2DConfig(matcher=name))),
-                                     ("defaults", Laser2DConfig(matcher=name))):
+                                     ("real laser", config_with(name, {}, None))):
                 matcher = make_matcher(name, cfg)
                 nees, err, sx = [], [], []
                 for a, b in pairs:

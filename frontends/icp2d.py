@@ -21,6 +21,20 @@ from frontends.scan2d import ScanPoints, make_scan_points
 from proto.se2 import rotate_vectors, transform_points, wrap
 
 
+# The roughness model (frontends/matching.py MatchNoise), effective_points fitted on Intel's relation
+# pairs (95 % inside the 95 % ellipsoid; benchmarks/bench_covariance.py --calibrate intel). On FR079's,
+# out of sample: NEES mean 5.7, 89.6 % inside the 99 % ellipsoid (the residual model fitted the same
+# way: 8.7, 78 %). For the frontend: PipelineConfig laser.icp.noise = {"model": "roughness",
+# "effective_points": 1.55} (full logs: Intel 0.0141 m / 0.214 deg, 99.66 % of loops held).
+ROUGHNESS_NOISE = MatchNoise(effective_points=1.55)
+# The default, as before (effective_points 3.5: NEES 1.77 on Intel's relation pairs, 6.80 on FR079's;
+# its 5 mm / 0.1 deg floor). Not the roughness model, because the loop verifier and the Lu-Milios
+# matches (frontends/loop_closure.py) take their ICPConfig's noise from here too, and their gates are
+# tuned to this one: with the roughness model there, full Intel held 99.30 % of its loops (3,037
+# accepted), with this one 99.54-99.66 % (3,243-3,256).
+RESIDUAL_NOISE = MatchNoise(model="residual", effective_points=3.5, floor=(2.5e-5, 2.5e-5, 3e-6))
+
+
 class ICPConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     max_iterations: int = Field(30, ge=1)
@@ -31,11 +45,7 @@ class ICPConfig(BaseModel):
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    # The roughness model (frontends/matching.py MatchNoise); effective_points fitted on Intel's
-    # relation pairs (95 % inside the 95 % ellipsoid; benchmarks/bench_covariance.py --calibrate intel).
-    # On FR079's, out of sample: NEES mean 5.7, 89.6 % inside the 99 % ellipsoid (the residual
-    # model fitted the same way: 8.7, 78 %).
-    noise: MatchNoise = MatchNoise(effective_points=1.55)
+    noise: MatchNoise = RESIDUAL_NOISE   # or ROUGHNESS_NOISE (above)
 
 
 @dataclass(frozen=True)

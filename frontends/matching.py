@@ -56,10 +56,10 @@ class MatchNoise(BaseModel):
     ``None``: independent residuals only (a simulated laser). ``range_quantum`` q bounds rho2
     from below by the quantization's own variance q^2 / 12 (a wall whose ranges round to the
     same centimetre looks smoother than the sensor is). ``floor`` is added in the scan's
-    tangent; here only a numerical guard (1 mm, 0.006 deg): an absolute floor the size of a
-    match's error (the earlier 5 mm, 0.1 deg) carries much of a smooth log's covariance
-    and none of a rough one's, which made the fit on Intel overconfident on FR079
-    (mean NEES 9.1 instead of 7.2 there, bench_covariance.py).
+    tangent; by default only a numerical guard (1 mm, 0.006 deg): an absolute floor near the
+    size of a match's error carries much of a smooth log's covariance and little of a rough
+    one's, so a fit on Intel is more overconfident on FR079 (ICP, roughness model fitted to
+    mean NEES 3 on Intel: 9.1 on FR079 with a 4.1 mm / 0.1 deg floor, 7.2 without).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)

@@ -5,6 +5,7 @@ model as wide for 180 beams as for 720 on the same walls, the corridor still lon
 import numpy as np
 import pytest
 
+from frontends.icp2d import ROUGHNESS_NOISE
 from frontends.laser2d import Laser2DConfig, ideal_sensor, make_matcher
 from frontends.matching import IDEAL_SENSOR, MatchNoise, scan_roughness
 from proto.se2 import compose, tangent_error
@@ -24,6 +25,12 @@ def _pairs(laser: str, n: int, seed: int = 3):
     rng = np.random.default_rng(seed)
     return [(scan_points(ROOM, AMOS_REFERENCE, angles, max_range, sigma, rng),
              scan_points(ROOM, CURRENT, angles, max_range, sigma, rng)) for _ in range(n)]
+
+
+def _real(name: str) -> Laser2DConfig:
+    """The real-laser roughness model: IDC's default, ICP's ROUGHNESS_NOISE."""
+    cfg = Laser2DConfig(matcher=name)
+    return cfg.model_copy(update={"icp": cfg.icp.model_copy(update={"noise": ROUGHNESS_NOISE})})
 
 
 def _run(matcher, pairs, truth=AMOS_TRUTH, guess=np.zeros(3)):
@@ -89,7 +96,7 @@ def test_real_laser_covariance_does_not_shrink_with_the_beam_count(name):
     for label, angles in (("180", angles180), ("720", angles720)):
         pairs = [(scan_points(ROOM, AMOS_REFERENCE, angles, 30.0, 0.01, rng),
                   scan_points(ROOM, CURRENT, angles, 30.0, 0.01, rng)) for _ in range(10)]
-        _, covs = _run(make_matcher(name, Laser2DConfig(matcher=name)), pairs)
+        _, covs = _run(make_matcher(name, _real(name)), pairs)
         traces[label] = np.median([np.trace(c[:2, :2]) for c in covs]), np.median(covs[:, 2, 2])
         _, bare = _run(make_matcher(name, ideal_sensor(Laser2DConfig(matcher=name))), pairs)
         traces["bare" + label] = np.median([np.trace(c[:2, :2]) for c in bare]), np.median(bare[:, 2, 2])
@@ -107,7 +114,7 @@ def test_corridor_stays_long_with_the_real_laser_model(name):
     rng = np.random.default_rng(2)
     a = scan_points(walls, ref, angles, 30.0, 0.01, rng)
     b = scan_points(walls, compose(ref, truth), angles, 30.0, 0.01, rng)
-    matcher = make_matcher(name, Laser2DConfig(matcher=name))
+    matcher = make_matcher(name, _real(name))
     m = matcher.match(matcher.build_reference([(np.zeros(3), matcher.describe(a))]), b, truth + [-0.2, 0, 0])
     lam, vec = np.linalg.eigh(m.covariance[:2, :2])
     assert abs(vec[0, 1]) > 0.99          # the major axis along the corridor (x)

@@ -11,8 +11,8 @@ ANGLES = np.radians(np.arange(-90, 90, 1.0))
 WALLS = np.vstack([box_room(12, 8), [[4, 0, 4, 3], [8, 8, 8, 5], [0, 4, 2, 4], [6, 3, 7, 3]]])
 
 
-def _points(pose, seed, sigma=0.01):
-    r = cast(WALLS, pose, ANGLES, 30, sigma, np.random.default_rng(seed)).astype(np.float32)
+def _points(pose, seed):
+    r = cast(WALLS, pose, ANGLES, 30, 0.01, np.random.default_rng(seed)).astype(np.float32)
     return ranges_to_points(r, ANGLES[0], np.radians(1.0), 0.0, 30.0)
 
 
@@ -53,10 +53,8 @@ def test_an_unmatchable_scan_falls_back_to_odometry():
 
 def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
     v = LoopVerifier()
-    # As rough as a real SICK's scans (Intel: 4.6 mm): the match covariance scales with the
-    # scan's roughness, and 1 cm puts a true loop at the verifier's 2.5 cm sigma gate.
-    ref = make_scan_points(_points((3.0, 2.0, 0.0), 1, 0.005))
-    cur = make_scan_points(_points((3.4, 2.3, 0.2), 2, 0.005))
+    ref = make_scan_points(_points((3.0, 2.0, 0.0), 1))
+    cur = make_scan_points(_points((3.4, 2.3, 0.2), 2))
     truth = between(np.array([3.0, 2.0, 0.0]), np.array([3.4, 2.3, 0.2]))
     guess = truth + np.array([0.4, -0.3, np.radians(8)])      # drift the search must absorb
     ok = v.verify(0, [(np.zeros(3), ref)], 1, cur, guess)

@@ -6,6 +6,7 @@ the full logs)."""
 import numpy as np
 import pytest
 
+from frontends.icp2d import ROUGHNESS_NOISE
 from frontends.laser2d import MATCHERS, Laser2DConfig, make_matcher
 from formats.carmen import read_carmen
 from evaluation.relations import load_relations
@@ -19,8 +20,9 @@ STANDS_BY = {"icp": 0.9, "cox": 0.65, "ccf": 0.1, "idc": 0.75, "combined": 0.75}
 # millimetres (on Intel's first 300 s: mean NEES 76 from one pair): the mean says nothing
 # of the rest, so theirs is judged by the median and the share inside the 95 % ellipsoid.
 BY_MEDIAN = {"cox", "combined"}
-# Outside the 99 % ellipsoid (1 % if honest), defaults on the first 300 s: icp 2.4 % / 7.8 %
-# (ccf's few pairs: 2 of 39 on Intel, so at least 3 pairs are allowed).
+# Outside the 99 % ellipsoid (1 % if honest) on the first 300 s: icp 0 % / 9.2 % (its default, the
+# residual model), 2.4 % / 7.8 % (ROUGHNESS_NOISE); ccf's few pairs: 2 of 39 on Intel, so at
+# least 3 pairs are allowed.
 TAIL = {"intel": 0.05, "fr079": 0.10}
 
 
@@ -55,11 +57,24 @@ def test_matcher_on_real_pairs(segments, name, matcher):
         assert 1 - s.inside99 < max(TAIL[name], 3 / s.accepted), f"{name}/{matcher}: {s.row()}"
 
 
+@pytest.mark.parametrize("name", LOGS)
+def test_icp_roughness_model_on_real_pairs(segments, name):
+    """ICP with ROUGHNESS_NOISE (the frontend's option; fitted on all of Intel): first 300 s,
+    NEES mean 3.3 on Intel, 3.9 on FR079."""
+    cfg = Laser2DConfig()
+    cfg = cfg.model_copy(update={"icp": cfg.icp.model_copy(update={"noise": ROUGHNESS_NOISE})})
+    s = nees_summary(evaluate_matcher(make_matcher("icp", cfg), segments[name]))
+    assert 1.5 <= s.mean <= 6.0, f"{name}: {s.row()}"
+    assert 1 - s.inside99 < TAIL[name], f"{name}: {s.row()}"
+
+
 def _make(name: str, effective_points: float):
+    """The matcher with the roughness noise model (ICP's ROUGHNESS_NOISE, IDC's default)."""
     cfg = Laser2DConfig(matcher=name)
     part = getattr(cfg, name)
+    noise = ROUGHNESS_NOISE if name == "icp" else part.noise
     cfg = cfg.model_copy(update={name: part.model_copy(update={
-        "noise": part.noise.model_copy(update={"effective_points": effective_points})})})
+        "noise": noise.model_copy(update={"effective_points": effective_points})})})
     return make_matcher(name, cfg)
 
 
@@ -71,7 +86,7 @@ def test_covariance_fitted_on_one_log_holds_on_the_other(segments, matcher, fitt
     tail within 10x of 1 %. Measured on the first 300 s: icp 3.1 on FR079 (fitted on Intel),
     1.9 on Intel (fitted on FR079); idc 2.6 and 2.0. (The full logs are further apart:
     5.7 and 1.1 for icp, bench_covariance.py.)"""
-    start = getattr(Laser2DConfig(), matcher).noise.effective_points
+    start = (ROUGHNESS_NOISE if matcher == "icp" else getattr(Laser2DConfig(), matcher).noise).effective_points
     n, fit = calibrate(lambda k: _make(matcher, k), segments[fitted_on], start)
     assert np.quantile(fit.nees, 0.95) == pytest.approx(7.815, rel=0.05)
     s = nees_summary(evaluate_matcher(_make(matcher, n), segments[checked_on]))
