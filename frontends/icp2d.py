@@ -2,8 +2,9 @@
 
 Gauss-Newton on (x, y, theta) with a shrinking correspondence distance and
 Huber weights. The covariance comes from the match itself: the Hessian of the
-point-to-line residuals scaled by their observed variance, so a corridor gives a
-large variance along the corridor and a cluttered room a small one.
+point-to-line residuals gives its shape (a corridor gives a large variance along
+the corridor, a cluttered room a small one), the noise model its size (from the
+residuals and the scan's own roughness, frontends/matching.py MatchNoise).
 """
 
 from __future__ import annotations
@@ -14,12 +15,25 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from frontends.matching import MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate, tangent_covariance
+from frontends.matching import (MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate,
+                                scan_roughness, tangent_covariance)
 from frontends.scan2d import ScanPoints, make_scan_points
 from proto.se2 import rotate_vectors, transform_points, wrap
 
 
 _TINY = 1e-9 * np.eye(3)   # keeps a degenerate normal matrix solvable
+# The roughness model (frontends/matching.py MatchNoise), effective_points fitted on Intel's relation
+# pairs (95 % inside the 95 % ellipsoid; benchmarks/bench_covariance.py --calibrate intel). On FR079's,
+# out of sample: NEES mean 5.7, 89.6 % inside the 99 % ellipsoid (the residual model fitted the same
+# way: 8.7, 78 %). For the frontend: PipelineConfig laser.icp.noise = {"model": "roughness",
+# "effective_points": 1.55} (full logs: Intel 0.0141 m / 0.214 deg, 99.66 % of loops held).
+ROUGHNESS_NOISE = MatchNoise(effective_points=1.55)
+# The default, as before (effective_points 3.5: NEES 1.77 on Intel's relation pairs, 6.80 on FR079's;
+# its 5 mm / 0.1 deg floor). Not the roughness model, because the loop verifier and the Lu-Milios
+# matches (frontends/loop_closure.py) take their ICPConfig's noise from here too, and their gates are
+# tuned to this one: with the roughness model there, full Intel held 99.30 % of its loops (3,037
+# accepted), with this one 99.54-99.66 % (3,243-3,256).
+RESIDUAL_NOISE = MatchNoise(model="residual", effective_points=3.5, floor=(2.5e-5, 2.5e-5, 3e-6))
 
 
 class ICPConfig(BaseModel):
@@ -32,9 +46,7 @@ class ICPConfig(BaseModel):
     tolerance_xy: float = Field(1e-4, gt=0)
     tolerance_theta: float = Field(5e-5, gt=0)
     min_inliers: int = Field(20, ge=3)
-    # 3.5 effective points: NEES 1.65 on Intel's, 5.97 on FR079's relation pairs
-    # (benchmarks/bench_matchers_real.py); the error does not shrink with the beam count.
-    noise: MatchNoise = MatchNoise(effective_points=3.5)
+    noise: MatchNoise = RESIDUAL_NOISE   # or ROUGHNESS_NOISE (above)
     # A normal fitted to a few close points is tilted by their range noise; along a
     # corridor's walls those tilts add up to information the scan does not have (in a
     # simulated corridor, a loop match 17 m off along it claimed a sigma of 2.4 cm there).
@@ -69,6 +81,7 @@ class PointToLineICP:
         self.config = config or ICPConfig()
         self.normal_neighbours = normal_neighbours
         self.normal_radius = normal_radius
+        self._last_roughness: tuple[np.ndarray, float] | None = None
 
     def describe(self, points: np.ndarray) -> ScanPoints:
         return make_scan_points(points, self.normal_neighbours, self.normal_radius)
@@ -93,6 +106,7 @@ class PointToLineICP:
         pw = np.ones(n) if point_weights is None else np.asarray(point_weights, float)
         converged = False
         it = 0
+        rough = self.roughness(points) if cfg.noise.needs_roughness else None
         # Coarse-to-fine gates: iterate at a gate until the update is small, then
         # tighten; a good guess needs a few iterations per level, not a fixed count.
         levels = list(np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels))
@@ -109,7 +123,7 @@ class PointToLineICP:
             g = Jw @ r
             if prior_info is not None:
                 # Scan information in the units of the final covariance, plus the prior.
-                info = cfg.noise.scale(w.sum()) * max(float((w * r * r).sum() / w.sum()), 1e-6)
+                info = cfg.noise.variance(max(float((w * r * r).sum() / w.sum()), 1e-6), w.sum(), rough)
                 off = pose - start
                 off[2] = wrap(off[2])
                 H = H / info + prior_info
@@ -146,7 +160,7 @@ class PointToLineICP:
             J = self._honest_jacobian(J, w, reference.weights[self._last_idx])
         H = (J * w[:, None]).T @ J
         sigma2 = float((w * r * r).sum() / max(w.sum() - 3.0, 1.0))
-        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise),
+        cov = tangent_covariance(hessian_covariance(H, sigma2, w.sum(), cfg.noise, rough),
                                  pose[2], cfg.noise.floor)
         rmse = float(np.sqrt((r * r).mean()))
         return MatchResult(pose, cov, m, n, rmse, it, converged, self.name, is_degenerate(cov))
@@ -164,6 +178,16 @@ class PointToLineICP:
         J = J.copy()
         J[:, :2] -= np.where(fake, c, 0.0)[:, None] * u[None, :]
         return J
+
+    def roughness(self, points: np.ndarray) -> float:
+        """The scan's roughness on the neighbourhoods its normals would be fitted on (kept for
+        the last scan: the frontend's retries and the loop verifier match one scan again)."""
+        last = self._last_roughness
+        if last is not None and last[0] is points:
+            return last[1]
+        value = scan_roughness(points, self.normal_neighbours, self.normal_radius)
+        self._last_roughness = (points, value)
+        return value
 
     def _linearize(self, ref: Reference, points, pose, gate, pw):
         # (the hot loop of every match: arrays filled in place rather than stacked, same values)

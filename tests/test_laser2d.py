@@ -67,12 +67,10 @@ def test_loop_verifier_accepts_a_true_loop_and_rejects_a_wrong_place():
     assert not bad.accepted
 
 
-CORRIDOR_MATCHERS = [pytest.param(m, marks=pytest.mark.xfail(strict=True, reason=(
-    "IDC's point pairs claim the corridor's length (AMOS sec. 4.1, figure 9): the "
-    "combined matcher hands corridors to Cox for that reason"))) if m == "idc" else m for m in MATCHERS]
-
-
-@pytest.mark.parametrize("matcher", CORRIDOR_MATCHERS)
+# (IDC's point pairs claim the corridor's length, AMOS sec. 4.1, figure 9; with the roughness
+# noise model its covariance no longer shrinks with the pairs' count, the match is flagged
+# degenerate and the frontend follows odometry along.)
+@pytest.mark.parametrize("matcher", MATCHERS)
 def test_corridor_drive_follows_odometry_along_and_the_scan_across(matcher):
     # A corridor with its ends out of range: the scans fix y and heading, only
     # odometry knows x. Odometry over-reads x by 5 %: the frontend must follow it
