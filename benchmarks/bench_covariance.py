@@ -10,7 +10,7 @@ inside its 95 % ellipsoid there: evaluation/pairs.py ``calibrate``) and the fit 
 on, out of sample on the other. The matcher's defaults are evaluated too. Reported: the
 NEES mean (3 = honest), the shares inside the 95 % / 99 % chi-square ellipsoids (0.95 /
 0.99 = honest), the median errors. The model fitted is each matcher's own, except ICP's:
-the roughness model (ROUGHNESS_NOISE; ICPConfig's default stays the residual model for the
+the roughness model (ROUGHNESS_NOISE: the frontend's default; ICPConfig's default stays the residual model for the
 loop closer), or --model for all. ``combined`` is not fitted on its own: it uses the cox
 and idc fits of the same log.
 

@@ -20,7 +20,7 @@ from frontends.combined import CombinedConfig, CombinedMatcher
 from frontends.cox import CoxConfig, ExtendedCox
 from proto.errors import BadInput
 from proto.factors import RelativePoseFactor
-from frontends.icp2d import ICPConfig, PointToLineICP
+from frontends.icp2d import ROUGHNESS_NOISE, ICPConfig, PointToLineICP
 from frontends.idc import ExtendedIDC, IDCConfig
 from frontends.matching import IDEAL_SENSOR, MatchResult
 from frontends.projection import ProjectionConfig, projection_filter_placed
@@ -61,7 +61,12 @@ class Laser2DConfig(BaseModel):
     projection_filter: bool = False
     projection_keyframes: int = Field(3, ge=1, description="recent keyframes the projection filter checks")
     projection: ProjectionConfig = ProjectionConfig()
-    icp: ICPConfig = ICPConfig()
+    # The local match's covariance from the roughness model (the scan's own roughness; fitted on
+    # Intel, checked on FR079: frontends/icp2d.py); the loop verifier and Lu-Milios matches keep
+    # their own ICPConfig (the residual model their gates are tuned to). Full logs, offline
+    # (benchmarks/offline_pipeline.py): Intel 0.0141 m / 0.215 deg, FR079 0.0299 m / 0.426 deg,
+    # as with the residual model.
+    icp: ICPConfig = ICPConfig(noise=ROUGHNESS_NOISE)
     cox: CoxConfig = CoxConfig()
     ccf: CCFConfig = CCFConfig()
     idc: IDCConfig = IDCConfig()

@@ -59,7 +59,7 @@ def test_matcher_on_real_pairs(segments, name, matcher):
 
 @pytest.mark.parametrize("name", LOGS)
 def test_icp_roughness_model_on_real_pairs(segments, name):
-    """ICP with ROUGHNESS_NOISE (the frontend's option; fitted on all of Intel): first 300 s,
+    """ICP with ROUGHNESS_NOISE (the frontend's default; fitted on all of Intel): first 300 s,
     NEES mean 3.3 on Intel, 3.9 on FR079."""
     cfg = Laser2DConfig()
     cfg = cfg.model_copy(update={"icp": cfg.icp.model_copy(update={"noise": ROUGHNESS_NOISE})})
