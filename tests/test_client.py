@@ -56,7 +56,7 @@ def _room_scan(seq: int, stamp: float) -> LaserScan2D:
 
 
 ROBOT_PROGRAM = """
-import json, sys
+import json, sys, time
 
 class Block:
     def find_spec(self, name, path=None, target=None):
@@ -86,7 +86,10 @@ with RobotClient.connect(ZenohSettings(connect=[ENDPOINT]), "bot1") as robot:
         robot.send_scan(_room_scan(i, t + 0.01))
     robot.send_odometry(Odometry2D(stamp=1000.6, x=0.0, y=0.0, theta=0.0))
     robot.wait_acked(timeout=60)
-    est = robot.pose()
+    # odometry is not acknowledged: the last one is in once the latest pose carries its stamp
+    deadline = time.monotonic() + 30
+    while (est := robot.pose()).stamp < 1000.6 and time.monotonic() < deadline:
+        time.sleep(0.05)
     past = robot.pose(stamp=1000.55)
     loaded = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
     print(json.dumps({"early": early, "acks": [a.accepted for a in robot.acks], "errors": len(robot.errors),
