@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Creates .venv/ in the repository root and installs zenloc (editable) with the service and its
-# test tools; installs the system library open3d needs (libusb-1.0) through apt when missing.
+# test tools; installs the system library open3d needs (libusb-1.0) and PostgreSQL (the tests
+# start a throwaway cluster of their own with its initdb/pg_ctl) through apt when missing.
 # Idempotent: a second run only checks that everything is there. Prints what it installed.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -20,6 +21,19 @@ else
   rm -f .setup-apt.log
   ok "installed (apt)"
 fi
+# the PostgreSQL store's tests (tests/pg.py) run initdb and pg_ctl from /usr/lib/postgresql/<version>/bin;
+# no system-wide cluster is started or used
+step "PostgreSQL (initdb, pg_ctl)"
+if ls /usr/lib/postgresql/*/bin/initdb > /dev/null 2>&1; then
+  ok "present ($(ls -d /usr/lib/postgresql/*/bin/initdb | sed 's#/usr/lib/postgresql/\([^/]*\)/.*#\1#' | sort -n | tail -1))"
+else
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  export DEBIAN_FRONTEND=noninteractive
+  { $SUDO apt-get install -y -q postgresql || { $SUDO apt-get update -q && $SUDO apt-get install -y -q postgresql; }; } \
+    > .setup-apt.log 2>&1 || { echo "failed (see .setup-apt.log)"; exit 1; }
+  rm -f .setup-apt.log
+  ok "installed (apt)"
+fi
 step "virtual environment .venv"
 if [ -x .venv/bin/python ]; then ok "present"; else "$PY" -m venv .venv && ok "created ($("$PY" --version))"; fi
 step "pip"
@@ -33,7 +47,7 @@ PYTHONWARNINGS=ignore .venv/bin/python -m pip install --quiet --disable-pip-vers
 rm -f .setup-pip.log
 ok "$(.venv/bin/python - <<'PY'
 from importlib.metadata import version
-print(", ".join(f"{p} {version(p)}" for p in ("zenloc", "gtsam", "eclipse-zenoh", "open3d-cpu", "numpy")))
+print(", ".join(f"{p} {version(p)}" for p in ("zenloc", "gtsam", "eclipse-zenoh", "open3d-cpu", "numpy", "psycopg")))
 PY
 )"
 step "the zenloc command"

@@ -46,7 +46,7 @@ from proto.names import is_valid_name
 from proto.registry import ODOMETRY_TYPES, SCAN_TYPES
 from service.queries import QueryHandlers
 from service.robot import Robot
-from service.store import read_map, stored_robots
+from service.store import is_url, read_map, stored_robots
 from service.workers import Factory, PipelineSettings, ProcessBackend, RobotHost
 
 __all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
@@ -88,6 +88,9 @@ class ServiceConfig(BaseModel):
     status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
     data_dir: Optional[str] = Field(None, description="durable store directory: one DIR/<robot>.zlmap per robot, "
                                                       "written before each scan is acked, resumed on start")
+    store: Optional[str] = Field(None, description="durable store: a directory (SQLite, as data_dir) or a "
+                                                   "postgresql://user@host/db URL (PostgreSQL, for several "
+                                                   "hosts); written before each scan is acked, resumed on start")
     map: Optional[str] = Field(None, description="a saved map (zenloc map save): every robot localizes on it, "
                                                  "frozen, instead of mapping")
     localization: LocalizationConfig = LocalizationConfig()
@@ -178,7 +181,8 @@ class ZenlocService:
                  pipeline_factory: Callable[[str], object] | None = None,
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
-                 localization_config: LocalizationConfig | None = None):
+                 localization_config: LocalizationConfig | None = None, store: str | None = None,
+                 holder: str | None = None):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
@@ -194,10 +198,14 @@ class ZenlocService:
         self.max_stamp_jump = max_stamp_jump
         self.drain_on_stop = drain_on_stop
         self.stop_timeout = stop_timeout
-        self.data_dir = data_dir
+        if store is not None and data_dir is not None and str(store) != str(data_dir):
+            raise BadInput("--store and --data-dir name two stores: give one")
+        #: where durable robots are kept: a directory (SQLite) or a postgresql:// URL, or None
+        self.store = None if store is None and data_dir is None else str(store if store is not None else data_dir)
+        self.data_dir = self.store if self.store is not None and not is_url(self.store) else None
         self.map_file = map_file
-        if data_dir is not None and map_file is not None:
-            raise BadInput("--map and --data-dir exclude each other: robots localizing on a frozen map "
+        if self.store is not None and map_file is not None:
+            raise BadInput("--map and --data-dir (--store) exclude each other: robots localizing on a frozen map "
                            "add nothing to it, so there is nothing to store")
         if map_file is not None:
             map_info = read_map(map_file)  # fail now, not in each robot's worker
@@ -207,7 +215,7 @@ class ZenlocService:
                      map_info.robot)
         self._factory: Factory = pipeline_factory or PipelineSettings(
             self.pipeline_config, localization_config or LocalizationConfig(),
-            None if map_file is None else str(map_file), None if data_dir is None else str(data_dir))
+            None if map_file is None else str(map_file), store=self.store, holder=holder)
         self.queries = QueryHandlers(self)
         self._session = session
         self._owns_session = session is None
@@ -256,7 +264,8 @@ class ZenlocService:
                     Path(self.data_dir).mkdir(parents=True, exist_ok=True)
                 except OSError as exc:
                     raise DataError(f"cannot use data directory {self.data_dir}: {exc}") from None
-                for name in stored_robots(self.data_dir):  # every stored robot is back before input flows
+            if self.store is not None:
+                for name in stored_robots(self.store):  # every stored robot is back before input flows
                     robot = self._get_or_create(name)
                     robot.restoring = True
                     robot.request(robot.resume)

@@ -5,10 +5,20 @@ and commits before the scan is acknowledged, so an acknowledged scan survives a
 kill -9. The same file, holding one robot, is also what ``zenloc map save`` writes
 and ``zenloc serve --map`` loads.
 
-``MapStore`` is the interface (append one ``ScanBatch``, load everything back);
-``SQLiteStore`` is the default backend: SQLite in WAL mode with synchronous=NORMAL,
-which survives the process being killed at any instant (the WAL is in the OS once
-COMMIT returns; only a power cut can lose the last transactions).
+``MapStore`` is the interface (append one ``ScanBatch``, load everything back, close);
+``open_store(target, robot)`` opens the backend a target names:
+
+    a directory          ``SQLiteStore``, the embedded default: one DIR/<robot>.zlmap per robot,
+                         SQLite in WAL mode with synchronous=NORMAL, which survives the process
+                         being killed at any instant (the WAL is in the OS once COMMIT returns;
+                         only a power cut can lose the last transactions); one writer per file
+                         (an flock on FILE.lock)
+    postgresql://...     ``PostgresStore`` (service/store_pg.py): every robot of every host in one
+                         database, for several hosts; one writer per robot (an advisory lock, and
+                         a lease epoch every write is fenced with, checked by the database)
+
+Both keep a schema version and migrate older stores forward when they open them
+(``SQLITE_MIGRATIONS`` here, ``store_pg.MIGRATIONS``); a store newer than this zenloc is refused.
 """
 
 from __future__ import annotations
@@ -31,7 +41,9 @@ FORMAT = "zenloc-map"
 FORMAT_VERSION = 1
 SUFFIX = ".zlmap"
 
-_SCHEMA = """
+#: the schema in versions: (version, what, SQL), applied in order by the first writer that opens
+#: an older file (PRAGMA user_version holds the version; files from before versions are 0)
+_SCHEMA_V1 = """
 CREATE TABLE IF NOT EXISTS meta (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS keyframes (
     key INTEGER PRIMARY KEY, stamp REAL NOT NULL,
@@ -57,6 +69,11 @@ CREATE TABLE IF NOT EXISTS scans (
     relative BLOB NOT NULL, local_pose BLOB NOT NULL, odom BLOB NOT NULL
 );
 """
+SQLITE_MIGRATIONS: list[tuple[int, str, str]] = [
+    (1, "keyframes, factors, queued loop closures, scans, meta", _SCHEMA_V1),
+    (2, "scans by stamp (resume looks the last one up)", "CREATE INDEX IF NOT EXISTS scans_stamp ON scans (stamp);"),
+]
+SCHEMA_VERSION = SQLITE_MIGRATIONS[-1][0]
 
 
 def _blob(a) -> bytes:
@@ -68,9 +85,51 @@ def _array(b: bytes, shape) -> np.ndarray:
 
 
 class MapStore(Protocol):
-    def append(self, batch: ScanBatch) -> None: ...
+    """One robot's durable state, whatever holds it."""
+
+    robot: str
+    #: the lease epoch this store writes with (SQLite: 0, its flock is the fence)
+    epoch: int
+
+    def append(self, batch: ScanBatch) -> None:
+        """Commit what one scan added, in one transaction, before the scan is acknowledged."""
+
     def load(self) -> StoredMap: ...
+
     def close(self) -> None: ...
+
+    def __enter__(self) -> "MapStore": ...
+
+    def __exit__(self, *exc) -> None: ...
+
+
+def is_url(target: str | Path) -> bool:
+    """Does a store target name a PostgreSQL database (otherwise it is a directory)?"""
+    return isinstance(target, str) and target.startswith(("postgresql://", "postgres://"))
+
+
+def describe(target: str | Path) -> str:
+    """A store target for logs, without its password."""
+    if not is_url(target):
+        return str(target)
+    scheme, rest = str(target).split("://", 1)
+    if "@" in rest:
+        login, host = rest.rsplit("@", 1)
+        rest = login.split(":", 1)[0] + "@" + host
+    return f"{scheme}://{rest}"
+
+
+def open_store(target: str | Path, robot: str, *, holder: Optional[str] = None,
+               lock_timeout: float = 10.0) -> MapStore:
+    """The store of ``robot`` in ``target`` (a directory or a postgresql:// URL), created if new,
+    locked for this writer, migrated to this zenloc's schema. ``holder`` names the writer in
+    PostgreSQL's lease and fence audit (default: host:pid)."""
+    if is_url(target):
+        from service.store_pg import PostgresStore  # noqa: PLC0415 (psycopg only when used)
+
+        return PostgresStore(str(target), robot, holder=holder, lock_timeout=lock_timeout)
+    Path(target).mkdir(parents=True, exist_ok=True)
+    return SQLiteStore(robot_store_path(target, robot), robot, lock_timeout=lock_timeout)
 
 
 class SQLiteStore:
@@ -89,8 +148,7 @@ class SQLiteStore:
                                       check_same_thread=False)
             self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute("PRAGMA synchronous=NORMAL")
-            if create:
-                self.db.executescript(_SCHEMA)
+            self._migrate(create)
             self._check_format(create)
         except sqlite3.DatabaseError as exc:
             self.close()
@@ -113,6 +171,20 @@ class SQLiteStore:
                     raise ServiceUnavailable(f"{self.path} is in use by another zenloc process") from None
                 time.sleep(0.05)
 
+    epoch = 0
+
+    def _migrate(self, create: bool) -> None:
+        """Bring the file to SCHEMA_VERSION (a writer), or check that this zenloc reads it."""
+        version = self.db.execute("PRAGMA user_version").fetchone()[0]
+        if version > SCHEMA_VERSION:
+            raise DataError(f"{self.path} has schema version {version}; this zenloc knows up to {SCHEMA_VERSION} "
+                            "(a newer zenloc wrote it)")
+        if not create:
+            return
+        for v, _, sql in SQLITE_MIGRATIONS:
+            if v > version:  # each step and its version in one transaction
+                self.db.executescript(f"BEGIN;\n{sql}\nPRAGMA user_version = {v};\nCOMMIT;")
+
     def _check_format(self, create: bool) -> None:
         rows = dict(self.db.execute("SELECT name, value FROM meta WHERE name IN ('format', 'version', 'robot')"))
         if not rows:
@@ -129,27 +201,22 @@ class SQLiteStore:
     # -- writing ---------------------------------------------------------------------------
     def append(self, batch: ScanBatch) -> None:
         db = self.db
+        rows = batch_rows(batch)
         db.execute("BEGIN")
         try:
-            if batch.keyframes:
-                db.executemany("INSERT INTO keyframes VALUES (?, ?, ?, ?, ?, ?)",
-                               [(k.key, k.stamp, _blob(k.pose), _blob(k.local_pose), _blob(k.odom),
-                                 _blob(k.points)) for k in batch.keyframes])
-            if batch.factors:
-                db.executemany(_INSERT_FACTOR, [(batch.first_factor + i, *_factor_row(f), 0)
-                                                for i, f in enumerate(batch.factors)])
-            if batch.removed:
-                db.executemany("UPDATE factors SET removed = 1 WHERE id = ?", [(int(i),) for i in batch.removed])
-            if batch.queued is not None:
+            if rows["keyframes"]:
+                db.executemany("INSERT INTO keyframes VALUES (?, ?, ?, ?, ?, ?)", rows["keyframes"])
+            if rows["factors"]:
+                db.executemany(_INSERT_FACTOR, rows["factors"])
+            if rows["removed"]:
+                db.executemany("UPDATE factors SET removed = 1 WHERE id = ?", [(i,) for i in rows["removed"]])
+            if rows["queued"] is not None:
                 db.execute("DELETE FROM queued")
-                db.executemany("INSERT INTO queued VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                               [(i, *_factor_row(f)) for i, f in enumerate(batch.queued)])
-            s = batch.scan
+                db.executemany("INSERT INTO queued VALUES (?, ?, ?, ?, ?, ?, ?, ?)", rows["queued"])
             db.execute("INSERT INTO scans (stamp, anchor, relative, local_pose, odom) VALUES (?, ?, ?, ?, ?)",
-                       (s.stamp, s.anchor, _blob(s.relative), _blob(s.local_pose), _blob(s.odom)))
-            if batch.meta:
-                db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)",
-                               [(k, json.dumps(v)) for k, v in batch.meta.items()])
+                       rows["scan"])
+            if rows["meta"]:
+                db.executemany("INSERT OR REPLACE INTO meta VALUES (?, ?)", rows["meta"])
             db.execute("COMMIT")
         except BaseException:
             db.execute("ROLLBACK")
@@ -180,34 +247,14 @@ class SQLiteStore:
     # -- reading ---------------------------------------------------------------------------
     def load(self) -> StoredMap:
         db = self.db
-        kfs = [KeyframeRow(k, t, _array(p, 3), _array(lp, 3), _array(o, 3), _array(pts, (-1, 2)))
-               for k, t, p, lp, o, pts in db.execute("SELECT * FROM keyframes ORDER BY key")]
-        rows = list(db.execute("SELECT id, from_key, to_key, delta, covariance, kind, source, robust, removed "
-                               "FROM factors ORDER BY id"))
-        if [r[0] for r in rows] != list(range(len(rows))):
-            raise DataError(f"{self.path}: factor positions are not 0..{len(rows) - 1}")
-        factors = [RelativePoseFactor(a, b, _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
-                   for _, a, b, d, c, kind, src, r, _ in rows]
-        removed = {i for i, *_, gone in rows if gone}
-        queued = [RelativePoseFactor(a, b, _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
-                  for a, b, d, c, kind, src, r in db.execute(
-                      "SELECT from_key, to_key, delta, covariance, kind, source, robust FROM queued ORDER BY pos")]
-        scans = [ScanRow(t, a, _array(r, 3), _array(lp, 3), _array(o, 3))
-                 for t, a, r, lp, o in db.execute(
-                     "SELECT stamp, anchor, relative, local_pose, odom FROM scans ORDER BY id")]
-        meta = {}
-        for name, value in db.execute("SELECT name, value FROM meta"):
-            if name in ("format", "version", "robot"):
-                continue
-            try:
-                meta[name] = json.loads(value)
-            except ValueError:
-                meta[name] = value
-        known = {k.key for k in kfs}
-        bad = [f for f in factors + queued if f.from_key not in known or f.to_key not in known]
-        if bad or any(s.anchor not in known for s in scans):
-            raise DataError(f"{self.path}: factors or scans refer to keyframes it does not hold")
-        return StoredMap(self.robot, kfs, factors, scans, meta, removed, queued)
+        return build_map(
+            self.robot, str(self.path),
+            db.execute("SELECT key, stamp, pose, local_pose, odom, points FROM keyframes ORDER BY key"),
+            db.execute("SELECT id, from_key, to_key, delta, covariance, kind, source, robust, removed "
+                       "FROM factors ORDER BY id"),
+            db.execute("SELECT from_key, to_key, delta, covariance, kind, source, robust FROM queued ORDER BY pos"),
+            db.execute("SELECT stamp, anchor, relative, local_pose, odom FROM scans ORDER BY id"),
+            db.execute("SELECT name, value FROM meta"))
 
     def close(self) -> None:
         db = getattr(self, "db", None)
@@ -236,13 +283,61 @@ def _factor_row(f: RelativePoseFactor) -> tuple:
     return (int(f.from_key), int(f.to_key), _blob(f.delta), _blob(f.covariance), f.kind, f.source, int(f.robust))
 
 
+def build_map(robot: str, where: str, keyframes, factors, queued, scans, meta) -> StoredMap:
+    """A StoredMap from a store's rows (either backend: the same columns, in order), checked."""
+    kfs = [KeyframeRow(int(k), t, _array(p, 3), _array(lp, 3), _array(o, 3), _array(pts, (-1, 2)))
+           for k, t, p, lp, o, pts in keyframes]
+    rows = list(factors)
+    if [r[0] for r in rows] != list(range(len(rows))):
+        raise DataError(f"{where}: factor positions are not 0..{len(rows) - 1}")
+    factors = [RelativePoseFactor(int(a), int(b), _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
+               for _, a, b, d, c, kind, src, r, _ in rows]
+    removed = {int(i) for i, *_, gone in rows if gone}
+    queued = [RelativePoseFactor(int(a), int(b), _array(d, 3), _array(c, (3, 3)), kind, bool(r), source=src)
+              for a, b, d, c, kind, src, r in queued]
+    scans = [ScanRow(t, int(a), _array(r, 3), _array(lp, 3), _array(o, 3)) for t, a, r, lp, o in scans]
+    values = {}
+    for name, value in meta:
+        if name in ("format", "version", "robot"):
+            continue
+        try:
+            values[name] = json.loads(value)
+        except ValueError:
+            values[name] = value
+    known = {k.key for k in kfs}
+    bad = [f for f in factors + queued if f.from_key not in known or f.to_key not in known]
+    if bad or any(s.anchor not in known for s in scans):
+        raise DataError(f"{where}: factors or scans refer to keyframes it does not hold")
+    return StoredMap(robot, kfs, factors, scans, values, removed, queued)
+
+
+def batch_rows(batch: ScanBatch) -> dict:
+    """One ScanBatch as the rows both backends write (keyframes, factors, removed ids, queued
+    or None, the scan, meta), each a tuple in column order."""
+    s = batch.scan
+    return {
+        "keyframes": [(int(k.key), float(k.stamp), _blob(k.pose), _blob(k.local_pose), _blob(k.odom),
+                       _blob(k.points)) for k in batch.keyframes],
+        "factors": [(batch.first_factor + i, *_factor_row(f), 0) for i, f in enumerate(batch.factors)],
+        "removed": [int(i) for i in batch.removed],
+        "queued": None if batch.queued is None else [(i, *_factor_row(f)) for i, f in enumerate(batch.queued)],
+        "scan": (float(s.stamp), int(s.anchor), _blob(s.relative), _blob(s.local_pose), _blob(s.odom)),
+        "meta": [(k, json.dumps(v)) for k, v in batch.meta.items()],
+    }
+
+
 def robot_store_path(data_dir: Path | str, robot: str) -> Path:
     return Path(data_dir) / f"{robot}{SUFFIX}"
 
 
-def stored_robots(data_dir: Path | str) -> list[str]:
-    """Robots with a store in ``data_dir`` (names are validated proto names, so file-safe)."""
-    d = Path(data_dir)
+def stored_robots(target: Path | str) -> list[str]:
+    """Robots with a store in ``target``: a directory's DIR/<robot>.zlmap files (names are validated
+    proto names, so file-safe), or a PostgreSQL database's robots."""
+    if is_url(target):
+        from service.store_pg import pg_stored_robots  # noqa: PLC0415
+
+        return pg_stored_robots(str(target))
+    d = Path(target)
     if not d.is_dir():
         return []
     return sorted(p.name[: -len(SUFFIX)] for p in d.glob(f"*{SUFFIX}") if p.is_file())

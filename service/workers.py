@@ -57,6 +57,13 @@ class PipelineSettings:
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     map_file: Optional[str] = None      # serve --map: every 2D laser robot localizes on it
     data_dir: Optional[str] = None      # serve --data-dir: every robot kept in DIR/<robot>.zlmap
+    store: Optional[str] = None         # serve --store DIR|postgresql://...: the same, either backend
+    holder: Optional[str] = None        # this host's name in a PostgreSQL store's leases (default host:pid)
+
+    @property
+    def store_target(self) -> Optional[str]:
+        """Where durable robots are kept (a directory or a postgresql:// URL), or None."""
+        return self.store if self.store is not None else self.data_dir
 
     @property
     def fuser(self):
@@ -75,8 +82,8 @@ class PipelineSettings:
         if self.map_file is not None:
             raise BadInput(f"robot {name!r}: this service localizes 2D laser robots on a saved map "
                            f"(serve --map); {what} are refused")
-        if self.data_dir is not None:
-            raise BadInput(f"the durable store (--data-dir) keeps 2D laser robots only, for now; {what} are "
+        if self.store_target is not None:
+            raise BadInput(f"the durable store (--data-dir, --store) keeps 2D laser robots only, for now; {what} are "
                            "refused (serve without --data-dir for this robot)")
         if kind == "sweep":
             from pipelines.sweeps import SweepMapping  # noqa: PLC0415
@@ -107,17 +114,16 @@ class RobotHost:
             self.pipeline = factory(name)
             return
         self.before = DeadReckoning(factory.fuser)
-        if factory.data_dir is not None:
-            self._open_store(factory.data_dir)
+        if factory.store_target is not None:
+            self._open_store(factory.store_target)
 
-    def _open_store(self, data_dir: str) -> None:
+    def _open_store(self, target: str) -> None:
         """A durable robot: its store, locked now (a worker of a killed service may still be
         finishing a scan on it); a stored robot is restored at once."""
-        from service.store import SQLiteStore, robot_store_path  # noqa: PLC0415
+        from service.store import describe, open_store  # noqa: PLC0415
 
-        Path(data_dir).mkdir(parents=True, exist_ok=True)
-        path = robot_store_path(data_dir, self.name)
-        self.store = SQLiteStore(path, self.name)
+        self.store = open_store(target, self.name, holder=self.factory.holder)
+        path = describe(target)
         stored = self.store.load()
         if stored.scans:
             pipe = self.factory.make(self.name, "laser2d")

@@ -4,13 +4,16 @@
   that needs them (directly or through another fixture) carries ``@pytest.mark.realdata``,
   checked at collection.
 * Under ``CI=true`` (``.ci/run``) a missing ``../shared/data`` is an error, not a skip: the
-  suite cannot go green by skipping its real-data tests.
+  suite cannot go green by skipping its real-data tests. The same holds for PostgreSQL
+  (``pg_cluster``, ``pg_url``: a throwaway cluster of the tests' own, tests/pg.py).
 """
 
 import os
 from pathlib import Path
 
 import pytest
+
+from tests.pg import pg_cluster, pg_url  # noqa: F401 (fixtures: a throwaway PostgreSQL, tests/pg.py)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

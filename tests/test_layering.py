@@ -8,7 +8,8 @@
     pipelines/      one robot's pipeline per sensor kind    on frontends, graph, maps, proto
     evaluation/     metrics, pair evaluation, plots         on pipelines, formats, ... (no transport)
     client/         the robot side: zenoh + proto only
-    service/        transport and orchestration             on everything
+    service/        transport and orchestration             on everything; the only place
+                    importing psycopg (the PostgreSQL store, service/store_pg.py)
 """
 
 import subprocess
@@ -20,6 +21,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("proto", "frontends", "graph", "maps", "formats", "pipelines", "evaluation", "client", "service")
 HEAVY = ("gtsam", "scipy", "filterpy", "open3d", "matplotlib", "cv2")
+
+DATABASE = ("psycopg", "psycopg_pool")
 
 RULES = {
     "proto": ("zenoh", *HEAVY, *(p for p in PROJECT if p != "proto")),
@@ -34,6 +37,7 @@ RULES = {
     "evaluation": ("zenoh", "client", "service"),
     "client": (*HEAVY, *(p for p in PROJECT if p not in ("client", "proto"))),
 }
+RULES = {package: (*rule, *DATABASE) for package, rule in RULES.items()}
 
 
 def _modules(package: str) -> list[str]:
@@ -54,6 +58,14 @@ def test_package_does_not_import_what_it_must_not(package):
     code = ("import sys\n" + "".join(f"import {m}\n" for m in modules)
             + f"bad = sorted(m for m in {RULES[package]!r} if m in sys.modules)\n"
             + "assert not bad, bad\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_the_store_imports_psycopg_only_for_a_postgresql_store():
+    code = ("import sys, service.store, service.workers, service.server\n"
+            "assert 'psycopg' not in sys.modules\n"
+            "import service.store_pg\n"
+            "assert 'psycopg' in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 

@@ -31,6 +31,9 @@ def serve(
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="keep every robot's map in DIR "
                                             "(written before each scan is acked; resumed on restart)"),
+    store: Optional[str] = typer.Option(None, "--store", envvar="ZENLOC_STORE",
+                                        help="durable store: a directory (SQLite, as --data-dir) or "
+                                        "postgresql://USER@HOST/DB (PostgreSQL: several hosts share it)"),
     map_file: Optional[Path] = typer.Option(None, "--map", help="localize every robot on this saved map "
                                             "(zenloc map save), frozen, instead of mapping"),
     user: Optional[str] = USER_OPT,
@@ -77,6 +80,8 @@ def serve(
             updates["status_every"] = status_every
         if data_dir is not None:
             updates["data_dir"] = str(data_dir)
+        if store is not None:
+            updates["store"] = store
         if map_file is not None:
             _need_file(map_file, "map file")
             updates["map"] = str(map_file)
@@ -95,7 +100,7 @@ def serve(
         try:
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
                                max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
-                               data_dir=cfg.data_dir, map_file=cfg.map,
+                               data_dir=cfg.data_dir, store=cfg.store, map_file=cfg.map,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
