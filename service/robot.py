@@ -9,6 +9,10 @@ it publishes and the snapshots its queries are answered from.
         └─► zenloc/<robot>/errors  ErrorReply per refused input (ZenlocService._refuse)
     snapshots: the latest pose and tf (encoded, ready to reply), the fused pose history (for
     ``pose?stamp=``): read by the query handlers without waiting for the worker
+    supervision: a pipeline process that died (a crash, the OOM killer, kill -9) is replaced
+    at once by another (``supervise``, on the worker: before each message, when a call fails,
+    and when the service's supervisor thread sees it), restored from the store; the message
+    it died under is tried once more (a scan the store already holds is acked, not redone)
 """
 
 from __future__ import annotations
@@ -96,6 +100,7 @@ class Robot:
         self.last_stamp: Optional[float] = None
         self.last_scan_stamp: Optional[float] = None
         self.restoring = False
+        self.restart_requested = False  # the service's supervisor asked the worker to replace the backend
         self.pipeline = Counters()  # the pipeline's counters after its last scan (keyframes, loops, fix)
 
         self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
@@ -233,7 +238,7 @@ class Robot:
                 loop_precision=p.loop_precision, loop_closures_violated=p.loops_violated,
                 localized=p.localized, relocalizations=p.relocalizations,
                 degenerate_scans=p.degenerate_scans, sparse_scans=p.sparse_scans,
-                errors_by_code=dict(self.errors_by_code),
+                errors_by_code=dict(self.errors_by_code), worker_restarts=c["worker_restarts"],
             )
 
     # -- the worker ----------------------------------------------------------------------------
@@ -273,6 +278,7 @@ class Robot:
                     break
                 self.busy = True
             try:
+                self.supervise()
                 if callable(item):
                     item()
                 else:
@@ -296,9 +302,57 @@ class Robot:
                       exc_info=None if isinstance(exc, WorkerFailed) else exc)
         self.service._refuse(self, self.name, kind, key, exc, seq=seq)
 
+    # -- supervision -----------------------------------------------------------------------------
+    def backend_dead(self) -> bool:
+        alive = getattr(self.backend, "alive", None)  # a process backend; a thread backend cannot die alone
+        return alive is not None and getattr(self.backend, "assigned", True) and not alive()
+
+    def supervise(self) -> bool:
+        """On the worker: if the robot's pipeline process died, start another in its place (a
+        durable robot's is restored from the store as it starts, and its counters are taken
+        over); True if it did."""
+        self.restart_requested = False
+        if not self.backend_dead() or self.stopping:
+            return False
+        old = self.backend
+        code = old.proc.poll()
+        service = self.service
+        with service._lock:
+            if not service._running:
+                return False
+            self.backend = service._backend(self.name)
+        try:
+            old.close(0.5)
+        except Exception:
+            log.debug("closing a dead backend failed", exc_info=True)
+        with self.cond:
+            self.counts["worker_restarts"] += 1
+            n = self.counts["worker_restarts"]
+        durable = service.store is not None
+        log.warning("robot %s: its pipeline process died (exit code %s); started another (restart %d)%s",
+                    self.name, code, n, ", restoring it from the store" if durable else
+                    "; without a store (--data-dir, --store) its map starts over")
+        if durable:
+            self.restoring = True
+            self.resume()
+        return True
+
+    def _supervised(self, call: Callable, stored: Optional[float] = None):
+        """``call()`` on the backend; if the process dies under it, once more on its replacement.
+        ``stored``: a scan's stamp: if the replacement's store already holds it (committed just
+        before the process died), it is not redone: None is returned."""
+        try:
+            return call()
+        except WorkerFailed:
+            if not self.supervise():
+                raise
+        if stored is not None and self.last_scan_stamp is not None and self.last_scan_stamp >= stored:
+            return None
+        return call()
+
     def _odometry(self, msg: Odometry2D, key: str) -> None:
         try:
-            out = self.backend.add_odometry(msg.stamp, msg.x, msg.y, msg.theta)
+            out = self._supervised(lambda: self.backend.add_odometry(msg.stamp, msg.x, msg.y, msg.theta))
             if out.in_map:
                 est = _estimate(msg.stamp, out.pose, out.covariance, "fused")
             else:  # no scan yet: no map frame, report odometry as it is
@@ -331,7 +385,15 @@ class Robot:
     def _scan(self, msg: LaserScan2D | SpinningSweep | TurntableFrame, key: str) -> None:
         t0 = time.perf_counter()
         try:
-            out, counters = self.backend.add(msg)
+            done = self._supervised(lambda: self.backend.add(msg), stored=msg.stamp)
+            if done is None:  # the store held it already: acknowledged now, as committed before the crash
+                log.warning("robot %s: scan %d was stored before its pipeline process died: acked", self.name,
+                            msg.seq)
+                with self.cond:
+                    self.last_scan_stamp = max(self.last_scan_stamp or msg.stamp, msg.stamp)
+                self.service._ack(self.name, msg, accepted=True, processing_ms=(time.perf_counter() - t0) * 1e3)
+                return
+            out, counters = done
             pose = _estimate(msg.stamp, out.pose, out.covariance, "graph")
             if out.fused is not None:
                 f = out.fused

@@ -229,6 +229,8 @@ class ZenlocService:
         self._started_at: Optional[float] = None
         self._running = False
         self._stopped = False
+        self._halt = threading.Event()  # stops the supervisor thread
+        self._supervisor: Optional[threading.Thread] = None
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -277,6 +279,9 @@ class ZenlocService:
             origin = zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY
             self._subscribers.append(s.declare_subscriber(INPUT_ALL, self._on_input, allowed_origin=origin))
             self._queryables.extend(self.queries.declare(s))
+            if self.workers == "process":
+                self._supervisor = threading.Thread(target=self._supervise, name="zenloc-supervisor", daemon=True)
+                self._supervisor.start()
         except BaseException:
             self.stop()
             raise
@@ -294,6 +299,7 @@ class ZenlocService:
             robots = list(self._robots.values())
             spare, self._spare = self._spare, None
         drain = self.drain_on_stop if drain is None else drain
+        self._halt.set()
         try:
             for ent in self._subscribers:  # no new input
                 self._undeclare(ent)
@@ -321,6 +327,22 @@ class ZenlocService:
                 except Exception:
                     log.debug("session close failed", exc_info=True)
             log.info("zenloc service stopped")
+
+    SUPERVISE_EVERY = 0.2
+
+    def _supervise(self) -> None:
+        """Every SUPERVISE_EVERY s: a robot whose pipeline process died gets another at once, on
+        its worker (Robot.supervise), even when no message comes to find out."""
+        while not self._halt.wait(self.SUPERVISE_EVERY):
+            for robot in self.robot_list():
+                try:
+                    if not robot.restart_requested and robot.backend_dead():
+                        robot.restart_requested = True
+                        robot.request(robot.supervise)
+                except ServiceUnavailable:
+                    pass
+                except Exception:
+                    log.exception("robot %s: supervision failed", robot.name)
 
     @staticmethod
     def _undeclare(ent) -> None:

@@ -2,7 +2,8 @@
 
 What test_service_server.py already covers for a single robot (a raising pipeline gets
 internal errors, backpressure is loud, a thread-worker flood does not delay another
-robot's first pose) is not repeated; here: a raising and a killed pipeline process
+robot's first pose) is not repeated; here: a raising and a killed pipeline process (started
+again by the service's supervision; tests/test_supervision.py: restored from a store)
 beside a healthy robot, a flood counted message by message (sent = processed + refused or superseded)
 while another robot replays, and huge messages decoded on the shared input thread.
 """
@@ -33,6 +34,7 @@ from tests.test_service_support import (  # noqa: F401 (fixture)
     scan,
     slow_for_some,
     status_of,
+    wait_until,
 )
 
 pytestmark = pytest.mark.timeout(90)
@@ -63,6 +65,8 @@ def test_a_raising_and_a_killed_pipeline_do_not_stop_another_robot(harness):
     proc = h.service._robots["dead1"].backend.proc  # its scan was acked: the pipeline is up
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(5)
+    # supervision starts another at once (no store here: its map starts over)
+    assert wait_until(lambda: h.service.robot_status("dead1").worker_restarts == 1, 10)
 
     n = 10
     for i in range(2, 2 + n):
@@ -74,18 +78,18 @@ def test_a_raising_and_a_killed_pipeline_do_not_stop_another_robot(harness):
     good = acks["good"].snapshot()
     assert len(good) == 1 + n and all(a.accepted for a in good)
     assert errors["good"].snapshot() == []
-    # the others' scans are answered too, every one refused with its error reply
-    for r in ("crash1", "dead1"):
-        late = acks[r].snapshot()[-n:]
-        assert not any(a.accepted for a in late), r
+    # the raising one's scans are answered too, every one refused with its error reply
+    late = acks["crash1"].snapshot()[-n:]
+    assert not any(a.accepted for a in late)
     crash_errors = errors["crash1"].wait_count(1 + n)
     assert all(e.code == "internal" and "boom" in e.message for e in crash_errors)
-    # dead1: each later odometry and scan is refused, none silently (2 per round)
-    dead_errors = errors["dead1"].wait_count(2 * n, timeout=10)
-    assert len(dead_errors) == 2 * n and all(e.code == "internal" for e in dead_errors)
-    assert all("process died" in e.message or "process is gone" in e.message for e in dead_errors)
+    # dead1 has a pipeline process again: each later odometry and scan is taken, none refused
+    dead = acks["dead1"].snapshot()
+    assert len(dead) == 1 + n and all(a.accepted for a in dead)
+    assert errors["dead1"].snapshot() == []
     st = status_of(h, "dead1")
-    assert st.scans_processed == 1 and st.scans_rejected == n and st.odom_rejected == n
+    assert st.scans_processed == 1 + n and st.scans_rejected == 0 and st.odom_rejected == 0
+    assert st.worker_restarts == 1
 
     # the healthy robot's pose is still answered, and so is the dead one's last pose (a snapshot)
     for r in ("good", "dead1"):

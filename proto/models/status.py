@@ -79,6 +79,8 @@ class RobotStatus(_Model):
                                                    "(a corridor): their factor's covariance is wide along it")
     sparse_scans: Count = Field(0, description="scans (sweeps) with returns on fewer than half of their beams")
     errors_by_code: dict[CodeName, Count] = Field(default_factory=dict)
+    worker_restarts: Count = Field(0, description="times its pipeline process died and was started again "
+                                                  "(restored from the store when the service has one)")
 
 
 class ServiceStatus(_Model):
