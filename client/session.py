@@ -91,6 +91,10 @@ class ZenohSettings(BaseModel):
     access: Optional[AccessControl] = Field(
         None, description="access-control rules this session enforces on the sessions connected to it "
         "(needs users_file: the rules are per account)")
+    lease_ms: Optional[int] = Field(
+        None, ge=200, le=600_000, description="zenoh transport lease announced to the other side: it sees this "
+        "session gone (its liveliness tokens removed) when nothing came for this long (zenoh's default: 10 s; "
+        "a fleet of service hosts sets it short so a failed host's robots move on quickly)")
     max_input_rate: Optional[float] = Field(
         None, gt=0, description="flood guard (see access.rate_limits): a connected session's odom or scan "
         "message sooner than 1/max_input_rate s after its previous one is dropped here, silently")
@@ -162,6 +166,9 @@ def config_entries(settings: ZenohSettings) -> dict[str, object]:
         out["access_control"] = acl_rules(settings.access)
     if settings.max_input_rate is not None:
         out["downsampling"] = rate_limits(settings.max_input_rate)
+    if settings.lease_ms is not None:
+        out["transport/link/tx/lease"] = settings.lease_ms
+        out["transport/link/tx/keep_alive"] = 4  # keep-alives per lease (zenoh's default ratio)
     return out
 
 

@@ -73,7 +73,10 @@ class QueryHandlers:
         """Robots a query addresses, with the key to reply on; (targets, concrete)."""
         qkey = str(query.key_expr)
         if not _has_wildcard(qkey):
-            return [(self.service.robot(keys.parse(qkey).robot), qkey)], True
+            name = keys.parse(qkey).robot
+            if not self.service.owns(name):
+                return [], True  # a fleet: the robot's owner answers, the other hosts stay silent
+            return [(self.service.robot(name), qkey)], True
         ke = zenoh.KeyExpr(qkey)
         robots = self.service.robot_list()
         return [(r, key_of(r.name)) for r in robots if ke.intersects(key_of(r.name))], False

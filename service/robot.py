@@ -101,6 +101,9 @@ class Robot:
         self.last_scan_stamp: Optional[float] = None
         self.restoring = False
         self.restart_requested = False  # the service's supervisor asked the worker to replace the backend
+        #: the last scan of the store it was restored from: a scan up to it that comes again (sent
+        #: to two hosts while they changed owners, or resent after a crash) is acked, not redone
+        self.stored_through: Optional[float] = None
         self.pipeline = Counters()  # the pipeline's counters after its last scan (keyframes, loops, fix)
 
         self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
@@ -173,6 +176,11 @@ class Robot:
         try:
             msg = wire.decode(payload, expected=ODOMETRY_TYPES if kind == "odom" else SCAN_TYPES) \
                 if isinstance(payload, bytes) else payload
+            if kind == "scan" and self.stored_through is not None and msg.stamp <= self.stored_through:
+                with self.cond:
+                    self.counts["scans_already_stored"] += 1
+                self.service._ack(self.name, msg, accepted=True, processing_ms=0.0)
+                return
             self._admit(kind, msg, sensor)
         except (ProtoError, ZenlocError) as exc:
             self.service._refuse(self, self.name, kind, key, exc, seq=getattr(msg, "seq", None))
@@ -239,6 +247,7 @@ class Robot:
                 localized=p.localized, relocalizations=p.relocalizations,
                 degenerate_scans=p.degenerate_scans, sparse_scans=p.sparse_scans,
                 errors_by_code=dict(self.errors_by_code), worker_restarts=c["worker_restarts"],
+                host=self.service.holder if self.service.fleet is not None else None,
             )
 
     # -- the worker ----------------------------------------------------------------------------
@@ -426,6 +435,7 @@ class Robot:
             self.last_scan_stamp = counters.last_scan_stamp
             if counters.last_scan_stamp is not None:
                 self.last_in["scan"] = max(self.last_in["scan"], counters.last_scan_stamp)
+                self.stored_through = counters.last_scan_stamp
 
     def trajectory(self) -> Trajectory2D:
         stamps, poses = self.backend.trajectory()

@@ -46,6 +46,7 @@ from proto.names import is_valid_name
 from proto.registry import ODOMETRY_TYPES, SCAN_TYPES
 from service.queries import QueryHandlers
 from service.robot import Robot
+from service.fleet import Fleet, default_host_id
 from service.store import is_url, read_map, stored_robots
 from service.workers import Factory, PipelineSettings, ProcessBackend, RobotHost
 
@@ -86,6 +87,10 @@ class ServiceConfig(BaseModel):
                     "is refused (stamp_jump), because once taken every later message would be 'time going "
                     "backwards'")
     status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
+    fleet: bool = Field(False, description="one of several hosts sharing the PostgreSQL store: robots owned by "
+                                           "rendezvous hashing over the live hosts (zenoh liveliness)")
+    host_id: Optional[str] = Field(None, description="this host's name in the fleet and the store's leases "
+                                                     "(default: hostname-pid)")
     data_dir: Optional[str] = Field(None, description="durable store directory: one DIR/<robot>.zlmap per robot, "
                                                       "written before each scan is acked, resumed on start")
     store: Optional[str] = Field(None, description="durable store: a directory (SQLite, as data_dir) or a "
@@ -182,7 +187,7 @@ class ZenlocService:
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
                  localization_config: LocalizationConfig | None = None, store: str | None = None,
-                 holder: str | None = None):
+                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
@@ -204,6 +209,14 @@ class ZenlocService:
         self.store = None if store is None and data_dir is None else str(store if store is not None else data_dir)
         self.data_dir = self.store if self.store is not None and not is_url(self.store) else None
         self.map_file = map_file
+        #: several hosts on one PostgreSQL store (service/fleet.py): robots owned by rendezvous hashing
+        self.fleet: Optional[Fleet] = None
+        if fleet:
+            if self.store is None or not is_url(self.store):
+                raise BadInput("--fleet needs a PostgreSQL store (--store postgresql://...) that every host shares")
+            self.fleet = Fleet(holder or default_host_id(), self._rebalance)
+            holder = self.fleet.host_id
+        self.holder = holder
         if self.store is not None and map_file is not None:
             raise BadInput("--map and --data-dir (--store) exclude each other: robots localizing on a frozen map "
                            "add nothing to it, so there is nothing to store")
@@ -215,7 +228,8 @@ class ZenlocService:
                      map_info.robot)
         self._factory: Factory = pipeline_factory or PipelineSettings(
             self.pipeline_config, localization_config or LocalizationConfig(),
-            None if map_file is None else str(map_file), store=self.store, holder=holder)
+            None if map_file is None else str(map_file), store=self.store, holder=holder,
+            lock_timeout=lock_timeout, steal=fleet)
         self.queries = QueryHandlers(self)
         self._session = session
         self._owns_session = session is None
@@ -266,11 +280,10 @@ class ZenlocService:
                     Path(self.data_dir).mkdir(parents=True, exist_ok=True)
                 except OSError as exc:
                     raise DataError(f"cannot use data directory {self.data_dir}: {exc}") from None
+            if self.fleet is not None:
+                self.fleet.start(s)  # the live hosts first: they say which stored robots are ours
             if self.store is not None:
-                for name in stored_robots(self.store):  # every stored robot is back before input flows
-                    robot = self._get_or_create(name)
-                    robot.restoring = True
-                    robot.request(robot.resume)
+                self._restore_stored()  # every stored robot (of ours) is back before input flows
             # Input first, zenloc/status last: a robot that sees zenloc/status answer
             # knows everything else is declared (declarations travel in order).
             # One subscriber for odometry and scans: zenoh-python runs each callback subscriber
@@ -300,6 +313,8 @@ class ZenlocService:
             spare, self._spare = self._spare, None
         drain = self.drain_on_stop if drain is None else drain
         self._halt.set()
+        if self.fleet is not None:
+            self.fleet.stop()  # the others take this host's robots over once it has let them go
         try:
             for ent in self._subscribers:  # no new input
                 self._undeclare(ent)
@@ -327,6 +342,55 @@ class ZenlocService:
                 except Exception:
                     log.debug("session close failed", exc_info=True)
             log.info("zenloc service stopped")
+
+    def _restore_stored(self) -> None:
+        """Every stored robot this host owns and does not run yet: made now, restored on its worker."""
+        for name in stored_robots(self.store):
+            if self.fleet is not None and not self.fleet.owns(name):
+                continue
+            with self._lock:
+                if name in self._robots:
+                    continue
+            robot = self._get_or_create(name)
+            robot.restoring = True
+            robot.request(robot.resume)
+
+    def owns(self, name: str) -> bool:
+        """Is this host the one that takes ``name``'s input and answers its keys?"""
+        return self.fleet is None or self.fleet.owns(name)
+
+    def _rebalance(self) -> None:
+        """The live hosts changed (service/fleet.py): let go of the robots another host owns now
+        (flushed: their queue drained and acked, their store closed), take up the stored ones
+        this host owns now."""
+        if not self._running:
+            return
+        with self._lock:
+            running = dict(self._robots)
+        gone = [(n, r) for n, r in running.items() if not self.fleet.owns(n)]
+        threads = [threading.Thread(target=self._release, args=item, daemon=True) for item in gone]
+        for t in threads:  # in parallel: a new owner waits for each of them
+            t.start()
+        try:
+            self._restore_stored()
+        except ZenlocError as exc:
+            log.error("fleet: cannot restore this host's robots: %s", exc)
+        for t in threads:
+            t.join()
+        log.info("fleet: host %s runs %d robots (%d handed over) of live hosts %s", self.fleet.host_id,
+                 len(self.robots), len(gone), ", ".join(self.fleet.hosts))
+
+    def _release(self, name: str, robot: Robot) -> None:
+        with self._lock:
+            if self._robots.get(name) is robot:
+                del self._robots[name]
+        robot.stop(discard=False)          # flush: what it queued is processed, stored and acked
+        robot.thread.join(self.stop_timeout)
+        try:
+            robot.close(5.0)               # the store closes: its lock goes, the new owner restores
+        finally:
+            robot.undeclare()
+        log.warning("fleet: robot %s handed over to host %s", name, self.fleet.owner(name))
 
     SUPERVISE_EVERY = 0.2
 
@@ -466,6 +530,8 @@ class ZenlocService:
         name = _robot_chunk(key)
         msg = data = None
         unread = False
+        if name is not None and not self.owns(name):
+            return  # another host's robot: its owner takes (and answers) it
         try:
             with self._lock:
                 robot = self._robots.get(name) if name is not None else None

@@ -59,6 +59,8 @@ class PipelineSettings:
     data_dir: Optional[str] = None      # serve --data-dir: every robot kept in DIR/<robot>.zlmap
     store: Optional[str] = None         # serve --store DIR|postgresql://...: the same, either backend
     holder: Optional[str] = None        # this host's name in a PostgreSQL store's leases (default host:pid)
+    lock_timeout: float = 10.0          # how long a new writer waits for the robot's previous one
+    steal: bool = False                 # fleet: then take the PostgreSQL lease all the same (fenced)
 
     @property
     def store_target(self) -> Optional[str]:
@@ -122,7 +124,8 @@ class RobotHost:
         finishing a scan on it); a stored robot is restored at once."""
         from service.store import describe, open_store  # noqa: PLC0415
 
-        self.store = open_store(target, self.name, holder=self.factory.holder)
+        f = self.factory
+        self.store = open_store(target, self.name, holder=f.holder, lock_timeout=f.lock_timeout, steal=f.steal)
         path = describe(target)
         stored = self.store.load()
         if stored.scans:

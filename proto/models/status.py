@@ -81,6 +81,8 @@ class RobotStatus(_Model):
     errors_by_code: dict[CodeName, Count] = Field(default_factory=dict)
     worker_restarts: Count = Field(0, description="times its pipeline process died and was started again "
                                                   "(restored from the store when the service has one)")
+    host: Optional[str] = Field(None, max_length=64, description="the service host that owns the robot (a fleet "
+                                                                 "of hosts on one PostgreSQL store)")
 
 
 class ServiceStatus(_Model):

@@ -34,6 +34,14 @@ def serve(
     store: Optional[str] = typer.Option(None, "--store", envvar="ZENLOC_STORE",
                                         help="durable store: a directory (SQLite, as --data-dir) or "
                                         "postgresql://USER@HOST/DB (PostgreSQL: several hosts share it)"),
+    workers: str = typer.Option("process", "--workers", help="where each robot's pipeline runs: process (its "
+                                "own, supervised: restarted from the store if it dies) or thread"),
+    fleet: bool = typer.Option(False, "--fleet", help="one of several hosts on the --store postgresql:// "
+                               "database: robots are shared out over the live hosts (rendezvous hashing)"),
+    host_id: Optional[str] = typer.Option(None, "--host-id", help="this host's name in the fleet "
+                                          "(default: hostname-pid)"),
+    lease: Optional[float] = typer.Option(None, "--lease", help="zenoh transport lease, seconds (a failed "
+                                          "host is seen gone after it; default 10, with --fleet 2)"),
     map_file: Optional[Path] = typer.Option(None, "--map", help="localize every robot on this saved map "
                                             "(zenloc map save), frozen, instead of mapping"),
     user: Optional[str] = USER_OPT,
@@ -68,6 +76,8 @@ def serve(
         z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
         if max_rate is not None:
             z["max_input_rate"] = max_rate
+        if lease is not None or (fleet and z.get("lease_ms") is None):
+            z["lease_ms"] = int(1000 * (lease if lease is not None else 2.0))
         if users is not None:
             from client.access import AccessControl  # noqa: PLC0415
 
@@ -82,6 +92,10 @@ def serve(
             updates["data_dir"] = str(data_dir)
         if store is not None:
             updates["store"] = store
+        if fleet:
+            updates["fleet"] = True
+        if host_id is not None:
+            updates["host_id"] = host_id
         if map_file is not None:
             _need_file(map_file, "map file")
             updates["map"] = str(map_file)
@@ -101,6 +115,7 @@ def serve(
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
                                max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
                                data_dir=cfg.data_dir, store=cfg.store, map_file=cfg.map,
+                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
