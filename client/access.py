@@ -1,14 +1,17 @@
 """Who may say what on the LAN: zenoh user/password accounts and access-control rules.
 
-A deployment has one account for the service and one per robot, in zenoh's own
-``user:password`` dictionary file. The router (or a service that robots reach directly)
-logs every session in against that file and enforces rules generated from it, so that
-robot ``r`` can only
+A deployment has one account for the service (every service host of a fleet logs in with
+it), operator accounts, and one per robot, in zenoh's own ``user:password`` dictionary
+file. The router (or a service that robots reach directly) logs every session in against
+that file and enforces rules generated from it, so that robot ``r`` can only
 
 * publish its inputs:          ``zenloc/r/odom``, ``zenloc/r/scan/<sensor>``
-* subscribe to and query its own outputs: ``zenloc/r/**`` and ``zenloc/status``
+* subscribe to and query its own keys: ``zenloc/r/**`` (not ``zenloc/status``, which names
+  every robot of the fleet)
 
-while the service account may do anything under ``zenloc/**``. Anything else is denied,
+an operator (``operators``: ``zenloc status``, dashboards) may subscribe to and query
+everything under ``zenloc/**`` (the fleet's status, every robot's outputs) but publish
+nothing, and the service account may do anything under ``zenloc/**``. Anything else is denied,
 and zenoh drops a denied message at the router, before it reaches the service: a robot
 cannot write into another robot's keys, spoof the service's outputs, or read another
 robot's poses. The robot names are the account names, so they obey proto.names (no
@@ -19,7 +22,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto import keys
 from proto.errors import InvalidName
@@ -27,12 +30,14 @@ from proto.names import validate_name
 
 from proto.errors import BadInput, DataError
 
-__all__ = ["AccessControl", "read_users", "acl_rules", "rate_limits"]
+__all__ = ["AccessControl", "DEFAULT_OPERATORS", "read_users", "acl_rules", "rate_limits"]
 
 # every message type zenoh's access control knows
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
 _MAX_USERS = 4096
+#: accounts that are operators when a users file has them (``--operator`` names others)
+DEFAULT_OPERATORS = ("operator",)
 
 
 class AccessControl(BaseModel):
@@ -42,28 +47,42 @@ class AccessControl(BaseModel):
     service_user: str = Field("zenloc", description="the account the zenloc service logs in with")
     robots: list[str] = Field(default_factory=list, description="robot accounts; each may only publish "
                                                                 "under zenloc/<its name>/")
+    operators: list[str] = Field(default_factory=list, description="operator accounts: may read the fleet's "
+                                                                   "status and every robot's outputs, publish "
+                                                                   "nothing")
 
     @field_validator("service_user")
     @classmethod
     def _service_name(cls, v: str) -> str:
         return _name(v, "service user")
 
-    @field_validator("robots")
+    @field_validator("robots", "operators")
     @classmethod
     def _robot_names(cls, v: list[str]) -> list[str]:
         for name in v:
-            _name(name, "robot")
+            _name(name, "account")
         if len(set(v)) != len(v):
-            raise ValueError("robot names repeat")
+            raise ValueError("account names repeat")
         return v
 
+    @model_validator(mode="after")
+    def _roles_apart(self) -> "AccessControl":
+        both = set(self.robots) & set(self.operators)
+        if both or self.service_user in self.operators:
+            raise ValueError(f"an account has one role: {sorted(both) or [self.service_user]} twice")
+        return self
+
     @classmethod
-    def from_users(cls, users_file: Path, service_user: str = "zenloc") -> "AccessControl":
-        """Every account in ``users_file`` but the service's is a robot of the same name."""
+    def from_users(cls, users_file: Path, service_user: str = "zenloc",
+                   operators: tuple[str, ...] | list[str] = DEFAULT_OPERATORS) -> "AccessControl":
+        """Every account in ``users_file`` but the service's and the operators' (those of
+        ``operators`` it has) is a robot of the same name."""
         users = read_users(users_file)
         if service_user not in users:
             raise BadInput(f"the service account {service_user!r} is not in {users_file}")
-        return cls(service_user=service_user, robots=sorted(u for u in users if u != service_user))
+        ops = sorted(u for u in users if u in set(operators) and u != service_user)
+        return cls(service_user=service_user, operators=ops,
+                   robots=sorted(u for u in users if u != service_user and u not in ops))
 
 
 def _name(v: str, what: str) -> str:
@@ -118,11 +137,20 @@ def acl_rules(access: AccessControl) -> dict:
     ]
     subjects = [{"id": "service", "usernames": [access.service_user]}]
     policies = [{"rules": ["service"], "subjects": ["service"]}]
+    if access.operators:
+        rules += [
+            _rule("operator-asks", ["declare_subscriber", "query", "declare_liveliness_subscriber",
+                                    "liveliness_query"], ["ingress"], [f"{p}/**"]),
+            _rule("operator-answers", ["put", "delete", "reply", "liveliness_token"], ["egress"], [f"{p}/**"]),
+        ]
+        subjects.append({"id": "operators", "usernames": list(access.operators)})
+        policies.append({"rules": ["operator-asks", "operator-answers", "robot-sees-declarations"],
+                         "subjects": ["operators"]})
     for r in access.robots:
         rules += [
             _rule(f"{r}-inputs", ["put"], ["ingress"], [keys.odom(r), f"{p}/{r}/scan/*"]),
-            _rule(f"{r}-asks", ["declare_subscriber", "query"], ["ingress"], [f"{p}/{r}/**", keys.status()]),
-            _rule(f"{r}-answers", ["put", "reply"], ["egress"], [f"{p}/{r}/**", keys.status()]),
+            _rule(f"{r}-asks", ["declare_subscriber", "query"], ["ingress"], [f"{p}/{r}/**"]),
+            _rule(f"{r}-answers", ["put", "reply"], ["egress"], [f"{p}/{r}/**"]),
         ]
         subjects.append({"id": f"robot-{r}", "usernames": [r]})
         policies.append({"rules": [f"{r}-inputs", f"{r}-asks", f"{r}-answers", "robot-sees-declarations"],

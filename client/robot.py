@@ -30,7 +30,7 @@ from typing import Callable, Iterator, Optional
 import zenoh
 
 from proto import keys, wire
-from proto.errors import ProtoError, ServiceUnavailable, ZenlocError, error_class
+from proto.errors import ProtoError, ServiceUnavailable, UnknownRobot, ZenlocError, error_class
 from proto.models import (ErrorReply, Odometry2D, PoseEstimate2D, RobotStatus, ScanAck, ServiceStatus,
                           Trajectory2D)
 from proto.names import validate_name
@@ -68,6 +68,33 @@ def query_one(session: zenoh.Session, selector: str, expected: type, timeout: fl
     raise ServiceUnavailable(f"no zenloc service answered {selector!r} within {timeout:g} s")
 
 
+def fleet_status(session: zenoh.Session, timeout: float = 5.0) -> tuple[ServiceStatus, int]:
+    """zenloc/status of every service host that answers (a fleet: each host answers for the robots
+    it owns), merged into one: (status, hosts that answered). Needs an operator's login where
+    access rules are on."""
+    try:
+        replies = list(session.get(keys.status(), timeout=timeout))
+    except zenoh.ZError as exc:
+        raise ServiceUnavailable(f"query {keys.status()!r} failed: {exc}") from None
+    parts = []
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            parts.append(wire.decode(reply.ok.payload.to_bytes(), expected=ServiceStatus))
+        except ProtoError as exc:
+            raise ServiceUnavailable(f"undecodable reply to {keys.status()!r}: {exc}") from None
+    if not parts:
+        raise ServiceUnavailable(f"no zenloc service answered {keys.status()!r} within {timeout:g} s")
+    robots = sorted((r for p in parts for r in p.robots), key=lambda r: r.name)
+    errors: dict[str, int] = {}
+    for p in parts:
+        for code, n in p.unattributed_errors.items():
+            errors[code] = errors.get(code, 0) + n
+    return ServiceStatus(version=parts[0].version, uptime_s=max(p.uptime_s for p in parts), robots=robots,
+                         unattributed_errors=errors), len(parts)
+
+
 def query_trajectory(session: zenoh.Session, robot: str, timeout: float = 30.0) -> Trajectory2D:
     return query_one(session, keys.trajectory(robot), Trajectory2D, timeout)
 
@@ -79,14 +106,23 @@ def _matching(pub: zenoh.Publisher) -> bool:
 
 
 def wait_for_service(session: zenoh.Session, timeout: float = 10.0,
-                     publishers: tuple[zenoh.Publisher, ...] = ()) -> None:
-    """Until zenloc/status answers and ``publishers`` have a subscriber; else ServiceUnavailable."""
+                     publishers: tuple[zenoh.Publisher, ...] = (), robot: Optional[str] = None) -> None:
+    """Until zenloc/status answers (``robot``: until zenloc/<robot>/status does, the robot's owner,
+    which is all a robot may ask where access rules are on; "unknown robot" is an answer) and
+    ``publishers`` have a subscriber; else ServiceUnavailable."""
     deadline = time.monotonic() + timeout
     last: Optional[Exception] = None
     while True:
         remaining = deadline - time.monotonic()
         try:
-            query_one(session, keys.status(), ServiceStatus, timeout=max(0.2, min(1.0, remaining)))
+            wait = max(0.2, min(1.0, remaining))
+            if robot is None:
+                query_one(session, keys.status(), ServiceStatus, timeout=wait)
+            else:
+                try:
+                    query_one(session, keys.robot_status(robot), RobotStatus, timeout=wait)
+                except UnknownRobot:
+                    pass
             if all(_matching(p) for p in publishers):
                 return
             last = ServiceUnavailable("service answers but does not subscribe to our keys yet")
@@ -246,7 +282,7 @@ class RobotClient:
     # -- sending ---------------------------------------------------------------------------------
     def wait_for_service(self, timeout: float = 10.0) -> None:
         """Until the service answers and subscribes to this robot's odometry and scans."""
-        wait_for_service(self.session, timeout, (self.odom_pub, self.scan_pub))
+        wait_for_service(self.session, timeout, (self.odom_pub, self.scan_pub), robot=self.robot)
 
     def send_odometry(self, msg: Odometry2D) -> None:
         self.tracker.wait_backlog(self.sent, self.max_backlog, self.timeout)

@@ -1,5 +1,7 @@
-# A zenoh router (TLS, logins, per-robot access rules), the zenloc service as its client and
-# one robot replaying a real log as another client.
+# A zenoh router (TLS, logins, per-robot access rules), PostgreSQL, two zenloc service hosts
+# as the router's clients sharing the PostgreSQL store (a fleet: robots shared out over the
+# live hosts, a killed host's robots resumed by the other), and one robot replaying a real log
+# as another client. docs/deployment.md: one host (--data-dir) or many (this file).
 #   docker/make-secrets.sh            (once: accounts, passwords, CA and router certificate)
 #   docker compose -f docker/compose.yaml up --build
 # Robots on the LAN connect to tls/<this host>:7447 with their account and secrets/ca.pem.
@@ -22,18 +24,42 @@ services:
       disable: true
     restart: unless-stopped
 
-  service:
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: zenloc
+      POSTGRES_DB: zenloc
+      POSTGRES_PASSWORD_FILE: /run/secrets/store.pw
+    secrets: [store.pw]
+    volumes: ["store:/var/lib/postgresql/data"]
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "zenloc", "-d", "zenloc"]
+      interval: 5s
+      retries: 12
+    restart: unless-stopped
+
+  service-a: &service
     <<: *image
-    command: ["serve", "--mode", "client", "--connect", "tls/router:7447", "--data-dir", "/var/lib/zenloc"]
+    command: ["serve", "--mode", "client", "--connect", "tls/router:7447",
+              "--store", "postgresql://zenloc@postgres:5432/zenloc", "--fleet", "--host-id", "a"]
     environment:
       ZENLOC_USER: zenloc
       ZENLOC_PASSWORD_FILE: /run/secrets/zenloc.pw
       ZENLOC_TLS_CA: /run/secrets/ca.pem
+      ZENLOC_STORE_PASSWORD_FILE: /run/secrets/store.pw
       ZENLOC_HEALTH_CONNECT: tls/router:7447
-    secrets: [zenloc.pw, ca.pem]
-    volumes: ["maps:/var/lib/zenloc"]
-    depends_on: [router]
+    secrets: [zenloc.pw, ca.pem, store.pw]
+    depends_on:
+      router:
+        condition: service_started
+      postgres:
+        condition: service_healthy
     restart: unless-stopped
+
+  service-b:
+    <<: *service
+    command: ["serve", "--mode", "client", "--connect", "tls/router:7447",
+              "--store", "postgresql://zenloc@postgres:5432/zenloc", "--fleet", "--host-id", "b"]
 
   robot:
     <<: *image
@@ -48,16 +74,17 @@ services:
     healthcheck:
       disable: true
     depends_on:
-      service:
+      service-a:
         condition: service_healthy
 
 volumes:
-  maps:
+  store:
 
 secrets:
   users.txt: {file: ./secrets/users.txt}
   zenloc.pw: {file: ./secrets/zenloc.pw}
   r1.pw: {file: ./secrets/r1.pw}
   ca.pem: {file: ./secrets/ca.pem}
+  store.pw: {file: ./secrets/store.pw}
   router.pem: {file: ./secrets/router.pem}
   router.key: {file: ./secrets/router.key}

@@ -20,8 +20,10 @@ for account in zenloc "${robots[@]}"; do
   printf '%s\n' "$pw" > "$dir/$account.pw"
   printf '%s:%s\n' "$account" "$pw" >> "$users"
 done
+# the PostgreSQL store's password (the postgres container sets it, the service hosts log in with it)
+openssl rand -hex 24 > "$dir/store.pw"
 hosts=(--host router --host localhost --host 127.0.0.1 --host "$(hostname)")
 for h in ${ZENLOC_CERT_HOSTS:-}; do hosts+=(--host "$h"); done
 "$zenloc" certs "$dir" "${hosts[@]}" > /dev/null
 chmod 644 "$dir"/*.pem "$dir"/*.pw "$dir"/users.txt "$dir"/router.key  # read by the containers' user
-echo "secrets in $dir: accounts zenloc ${robots[*]}; CA $dir/ca.pem"
+echo "secrets in $dir: accounts zenloc ${robots[*]}; CA $dir/ca.pem; store password $dir/store.pw"

@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Optional
 
-from client.access import AccessControl
+from client.access import DEFAULT_OPERATORS, AccessControl
 from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
 
 __all__ = ["router_settings", "run_router"]
@@ -26,10 +26,13 @@ log = logging.getLogger("zenloc.router")
 
 def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Path] = None,
                     service_user: str = "zenloc", tls: Optional[TlsSettings] = None,
-                    config_file: Optional[Path] = None, max_input_rate: Optional[float] = None) -> ZenohSettings:
-    """Router settings; with ``users_file`` every session must log in and robots are confined;
-    ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
-    access = AccessControl.from_users(users_file, service_user) if users_file is not None else None
+                    config_file: Optional[Path] = None, max_input_rate: Optional[float] = None,
+                    operators: Optional[list[str]] = None) -> ZenohSettings:
+    """Router settings; with ``users_file`` every session must log in and robots are confined
+    (``operators``: the accounts that read the fleet's status; default: ``operator`` if the
+    file has it); ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
+    access = AccessControl.from_users(users_file, service_user, operators or DEFAULT_OPERATORS) \
+        if users_file is not None else None
     return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
                          tls=tls, access=access, config_file=config_file, max_input_rate=max_input_rate)
 

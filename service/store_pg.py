@@ -118,9 +118,26 @@ def default_holder() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+#: a file whose first line is the store's password (never on a command line nor in the URL)
+PASSWORD_FILE_ENV = "ZENLOC_STORE_PASSWORD_FILE"
+
+
+def _password() -> dict:
+    path = os.environ.get(PASSWORD_FILE_ENV)
+    if not path:
+        return {}
+    try:
+        lines = open(path).read().splitlines()
+    except OSError as exc:
+        raise DataError(f"cannot read the store's password file {path}: {exc}") from None
+    if not lines or not lines[0]:
+        raise DataError(f"the store's password file {path} is empty")
+    return {"password": lines[0]}
+
+
 def _connect(url: str, **kw) -> psycopg.Connection:
     try:
-        return psycopg.connect(url, autocommit=True, connect_timeout=10, **kw)
+        return psycopg.connect(url, autocommit=True, connect_timeout=10, **_password(), **kw)
     except psycopg.OperationalError as exc:
         raise ServiceUnavailable(f"cannot reach the store {describe(url)}: {str(exc).strip()}") from None
 

@@ -62,14 +62,34 @@ def test_rules_confine_each_robot_to_its_prefix():
     assert by_id["r1-inputs"]["messages"] == ["put"]
     assert by_id["r1-inputs"]["key_exprs"] == ["zenloc/r1/odom", "zenloc/r1/scan/*"]
     assert by_id["r1-inputs"]["flows"] == ["ingress"]
-    # everything r1 may send or be sent names r1's prefix (or the service-wide status)
+    # everything r1 may send or be sent names r1's prefix: not zenloc/status, which names every robot
     for rid in ("r1-inputs", "r1-asks", "r1-answers"):
-        assert all(k.startswith("zenloc/r1/") or k == "zenloc/status" for k in by_id[rid]["key_exprs"])
+        assert all(k.startswith("zenloc/r1/") for k in by_id[rid]["key_exprs"])
+    assert "operator-asks" not in by_id  # no operator account, no operator rules
     assert by_id["service"]["key_exprs"] == ["zenloc/**"]
     subjects = {s["id"]: s for s in rules["subjects"]}
     assert subjects["robot-r2"]["usernames"] == ["r2"] and subjects["service"]["usernames"] == ["zenloc"]
     policies = {tuple(p["subjects"]): p["rules"] for p in rules["policies"]}
     assert "r2-inputs" not in policies[("robot-r1",)]
+
+
+def test_operators_read_everything_and_publish_nothing(tmp_path):
+    p = _users(tmp_path, "zenloc:s\nr1:a\noperator:o\nops2:p\n")
+    ac = AccessControl.from_users(p)
+    assert ac.operators == ["operator"] and ac.robots == ["ops2", "r1"]
+    ac = AccessControl.from_users(p, operators=["operator", "ops2"])
+    assert ac.operators == ["operator", "ops2"] and ac.robots == ["r1"]
+    rules = acl_rules(ac)
+    by_id = {r["id"]: r for r in rules["rules"]}
+    assert by_id["operator-asks"]["key_exprs"] == ["zenloc/**"] and by_id["operator-asks"]["flows"] == ["ingress"]
+    assert "put" not in by_id["operator-asks"]["messages"]                   # nothing in: no inputs, no outputs
+    assert set(by_id["operator-asks"]["messages"]) >= {"query", "declare_subscriber"}
+    assert by_id["operator-answers"]["flows"] == ["egress"]
+    policies = {tuple(x["subjects"]): x["rules"] for x in rules["policies"]}
+    assert policies[("operators",)] == ["operator-asks", "operator-answers", "robot-sees-declarations"]
+    assert {s["id"]: s for s in rules["subjects"]}["operators"]["usernames"] == ["operator", "ops2"]
+    with pytest.raises(ValidationError, match="one role"):
+        AccessControl(robots=["r1"], operators=["r1"])
 
 
 def _get(conf, key):

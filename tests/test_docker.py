@@ -40,13 +40,27 @@ def _accepted(argv: list[str]) -> None:
     assert r.exit_code == 0, f"zenloc {' '.join(argv)}: {r.output[-800:]}"
 
 
+def _zenloc_services(compose) -> dict:
+    return {n: s for n, s in compose["services"].items() if s.get("image") == "zenloc:latest"}
+
+
 def test_every_compose_command_is_a_valid_zenloc_command(compose):
     services = compose["services"]
-    assert set(services) == {"router", "service", "robot"}
-    for name, svc in services.items():
+    assert set(services) == {"router", "postgres", "service-a", "service-b", "robot"}
+    assert set(_zenloc_services(compose)) == set(services) - {"postgres"}
+    for name, svc in _zenloc_services(compose).items():
         _accepted(svc["command"])
-    assert services["service"]["command"][:3] == ["serve", "--mode", "client"]
     assert services["robot"]["command"][0] == "replay"
+    # two service hosts, clients of the router, one fleet on the PostgreSQL container
+    hosts = set()
+    for name in ("service-a", "service-b"):
+        cmd = services[name]["command"]
+        assert cmd[:3] == ["serve", "--mode", "client"] and "--fleet" in cmd
+        assert cmd[cmd.index("--store") + 1].startswith("postgresql://zenloc@postgres:")
+        hosts.add(cmd[cmd.index("--host-id") + 1])
+        assert services[name]["environment"]["ZENLOC_STORE_PASSWORD_FILE"] == "/run/secrets/store.pw"
+    assert len(hosts) == 2
+    assert services["postgres"]["environment"]["POSTGRES_PASSWORD_FILE"] == "/run/secrets/store.pw"
 
 
 def test_compose_mounts_only_secrets_that_make_secrets_makes(compose, secrets):
@@ -59,7 +73,7 @@ def test_compose_mounts_only_secrets_that_make_secrets_makes(compose, secrets):
         assert (secrets / s).is_file(), f"make-secrets.sh does not make {s}"
     # and every /run/secrets path a command or the environment names is mounted for that service
     for name, svc in compose["services"].items():
-        text = " ".join(svc["command"]) + " " + " ".join(str(v) for v in svc.get("environment", {}).values())
+        text = " ".join(svc.get("command", [])) + " " + " ".join(str(v) for v in svc.get("environment", {}).values())
         for used in re.findall(r"/run/secrets/([\w.]+)", text):
             assert used in svc.get("secrets", []), f"{name} reads {used} but does not mount it"
 
@@ -82,7 +96,7 @@ def test_made_secrets_are_consistent(secrets):
 def test_compose_environment_names_are_the_cli_envvars(compose):
     cli = "".join(p.read_text() for p in (Path(__file__).resolve().parents[1] / "service" / "cli").glob("*.py"))
     dockerfile = (DOCKER / "Dockerfile").read_text()
-    for name, svc in compose["services"].items():
+    for name, svc in _zenloc_services(compose).items():
         for var in svc.get("environment", {}):
             assert f'envvar="{var}"' in cli or f"${var}" in dockerfile, f"{name}: {var} is read by nothing"
 

@@ -25,7 +25,8 @@ from tests.test_service_support import Collector, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
-ACCOUNTS = {"zenloc": "service-secret", "r1": "r1-secret", "r2": "r2-secret", "r3": "r3-secret"}
+ACCOUNTS = {"zenloc": "service-secret", "r1": "r1-secret", "r2": "r2-secret", "r3": "r3-secret",
+            "operator": "operator-secret"}
 
 
 def _zenloc(*args: str, log: Path) -> subprocess.Popen:
@@ -150,6 +151,26 @@ def test_a_robot_cannot_publish_into_another_robots_keys(lan):
         with pytest.raises(ServiceUnavailable):
             query_one(r1, keys.pose("r3"), PoseEstimate2D, 2)
         assert query_one(r3, keys.pose("r3"), PoseEstimate2D, 10).x == pytest.approx(1.0)
+
+
+def test_the_fleet_status_needs_an_operator_login(lan):
+    """zenloc/status names every robot: a robot's login gets no answer (the router drops the
+    query), an operator's does; an operator publishes nothing a service would take."""
+    from client.robot import fleet_status
+
+    login = lan["login"]
+    with open_session(login("r1")) as r1, open_session(login("operator")) as op, \
+            open_session(login("zenloc")) as admin:
+        wait_for_service(r1, 30, robot="r1")    # what a robot may ask: its own status key
+        with pytest.raises(ServiceUnavailable):
+            query_one(r1, keys.status(), ServiceStatus, 2)
+        st, hosts = fleet_status(op, 10)
+        assert hosts == 1 and isinstance(st, ServiceStatus)
+        assert query_one(op, keys.robot_status("r1"), RobotStatus, 10).name == "r1"   # every robot's keys
+        before = _odom_received(admin, "opsbot")
+        op.put(keys.odom("opsbot"), wire.encode(Odometry2D(stamp=2_000_000_100.0, x=0.0, y=0.0, theta=0.0)))
+        time.sleep(1.0)
+        assert before == _odom_received(admin, "opsbot") == 0
 
 
 def _odom_received(session, robot: str) -> int:

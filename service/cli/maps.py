@@ -26,19 +26,20 @@ def status(
     """Query a running service's status."""
     with _handled():
         from proto import keys  # noqa: PLC0415
-        from proto.models import RobotStatus, ServiceStatus  # noqa: PLC0415
+        from proto.models import RobotStatus  # noqa: PLC0415
 
-        from client.robot import query_one  # noqa: PLC0415
+        from client.robot import fleet_status, query_one  # noqa: PLC0415
         from client.session import open_session  # noqa: PLC0415
 
         with open_session(_client_settings(connect, user, password_file, tls_ca)) as session:
             if robot is not None:
                 robots = [query_one(session, keys.robot_status(robot), RobotStatus, timeout)]
                 head = ""
-            else:
-                st = query_one(session, keys.status(), ServiceStatus, timeout)
+            else:  # every host of a fleet answers for its own robots
+                st, hosts = fleet_status(session, timeout)
                 robots = st.robots
-                head = f"zenloc {st.version}, up {st.uptime_s:.0f} s, {len(robots)} robots"
+                head = f"zenloc {st.version}, up {st.uptime_s:.0f} s, {len(robots)} robots" + \
+                    (f" on {hosts} hosts" if hosts > 1 else "")
         if head:
             console.print(head, highlight=False)
         for r in robots:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 from pathlib import Path
@@ -34,6 +35,9 @@ def serve(
     store: Optional[str] = typer.Option(None, "--store", envvar="ZENLOC_STORE",
                                         help="durable store: a directory (SQLite, as --data-dir) or "
                                         "postgresql://USER@HOST/DB (PostgreSQL: several hosts share it)"),
+    store_password_file: Optional[Path] = typer.Option(
+        None, "--store-password-file", envvar="ZENLOC_STORE_PASSWORD_FILE",
+        help="the PostgreSQL store's password: a file whose first line it is (never in the URL)"),
     workers: str = typer.Option("process", "--workers", help="where each robot's pipeline runs: process (its "
                                 "own, supervised: restarted from the store if it dies) or thread"),
     fleet: bool = typer.Option(False, "--fleet", help="one of several hosts on the --store postgresql:// "
@@ -51,6 +55,9 @@ def serve(
                                          help="robots connect to this service directly: their user:password "
                                          "file; each account may only publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an operator account in --users "
+                                                 "(reads zenloc/status and every robot; repeatable; default "
+                                                 "'operator')"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="certificate (PEM) for tls/ listeners"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     max_rate: Optional[float] = typer.Option(None, "--max-rate", help=MAX_RATE_HELP),
@@ -79,10 +86,10 @@ def serve(
         if lease is not None or (fleet and z.get("lease_ms") is None):
             z["lease_ms"] = int(1000 * (lease if lease is not None else 2.0))
         if users is not None:
-            from client.access import AccessControl  # noqa: PLC0415
+            from client.access import DEFAULT_OPERATORS, AccessControl  # noqa: PLC0415
 
             z["users_file"] = str(users)
-            z["access"] = AccessControl.from_users(users, service_user).model_dump()
+            z["access"] = AccessControl.from_users(users, service_user, operator or DEFAULT_OPERATORS).model_dump()
         updates = {"zenoh": z}
         if max_queue is not None:
             updates["max_queue"] = max_queue
@@ -92,6 +99,9 @@ def serve(
             updates["data_dir"] = str(data_dir)
         if store is not None:
             updates["store"] = store
+        if store_password_file is not None:  # the workers (child processes) read it too
+            _need_file(store_password_file, "store password file")
+            os.environ["ZENLOC_STORE_PASSWORD_FILE"] = str(store_password_file)
         if fleet:
             updates["fleet"] = True
         if host_id is not None:
@@ -147,6 +157,9 @@ def router(
                                          "accounts; each account but the service's is a robot that may only "
                                          "publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an operator account in --users "
+                                                 "(reads zenloc/status and every robot; repeatable; default "
+                                                 "'operator')"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
@@ -163,7 +176,7 @@ def router(
 
         try:
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
-            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate)
+            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate, operator)
         except ValidationError as exc:
             raise BadInput(f"invalid option: {first_problem(exc)}") from None
         if print_config:
