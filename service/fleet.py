@@ -77,7 +77,8 @@ class Fleet:
         self.on_change = on_change
         self.settle = settle
         self._lock = threading.Lock()
-        self._hosts: set[str] = {self.host_id}
+        self._hosts: set[str] = {self.host_id}   # as the liveliness samples say, moment by moment
+        self._view: set[str] = {self.host_id}    # settled: what ownership is computed from
         self._changed = threading.Event()
         self._halt = threading.Event()
         self._token = None
@@ -88,12 +89,15 @@ class Fleet:
     # -- membership ---------------------------------------------------------------------------
     @property
     def hosts(self) -> list[str]:
+        """The live hosts ownership is computed from: the liveliness samples' set once it has
+        been stable for ``settle`` s (a host flapping for a moment, as a loaded router's link
+        can, moves no robot)."""
         with self._lock:
-            return sorted(self._hosts)
+            return sorted(self._view)
 
     def owner(self, robot: str) -> Optional[str]:
         with self._lock:
-            return owner_of(robot, self._hosts)
+            return owner_of(robot, self._view)
 
     def owns(self, robot: str) -> bool:
         return self.owner(robot) == self.host_id
@@ -102,6 +106,13 @@ class Fleet:
         lv = session.liveliness()
         self._sub = lv.declare_subscriber(f"{HOSTS_PREFIX}/*", self._on_token, history=True)
         self._token = lv.declare_token(f"{HOSTS_PREFIX}/{self.host_id}")
+        for reply in lv.get(f"{HOSTS_PREFIX}/*", timeout=1.0):  # who is there already, before any robot
+            if reply.ok is not None:
+                with self._lock:
+                    self._hosts.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        with self._lock:
+            self._view = set(self._hosts)
+        self._changed.clear()
         self._thread = threading.Thread(target=self._run, name="zenloc-fleet", daemon=True)
         self._thread.start()
         log.info("fleet: host %s, live hosts %s", self.host_id, ", ".join(self.hosts))
@@ -119,7 +130,8 @@ class Fleet:
                 changed = self._hosts != before
             if changed:
                 log.warning("fleet: host %s %s; live hosts %s", host,
-                            "left" if sample.kind == zenoh.SampleKind.DELETE else "joined", ", ".join(self.hosts))
+                            "left" if sample.kind == zenoh.SampleKind.DELETE else "joined",
+                            ", ".join(sorted(self._hosts)))
                 self._changed.set()
         except Exception:  # nothing may escape into zenoh's thread
             log.exception("fleet: bad liveliness sample on %s", sample.key_expr)
@@ -128,11 +140,17 @@ class Fleet:
         while not self._halt.is_set():
             if not self._changed.wait(0.5):
                 continue
-            # a host leaving with others (a router's peers) comes as several samples: settle first
-            self._halt.wait(self.settle)
-            self._changed.clear()
+            # a host leaving with others comes as several samples, a flap as a leave and a join:
+            # wait until the set has not changed for ``settle`` s
+            while self._changed.is_set() and not self._halt.is_set():
+                self._changed.clear()
+                self._halt.wait(self.settle)
             if self._halt.is_set():
                 return
+            with self._lock:
+                if self._view == self._hosts:
+                    continue  # it came back as it was
+                self._view = set(self._hosts)
             self.changes += 1
             try:
                 self.on_change()

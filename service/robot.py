@@ -323,8 +323,10 @@ class Robot:
         self.restart_requested = False
         if not self.backend_dead() or self.stopping:
             return False
+        return self._replace_backend(f"its pipeline process died (exit code {self.backend.proc.poll()})")
+
+    def _replace_backend(self, why: str) -> bool:
         old = self.backend
-        code = old.proc.poll()
         service = self.service
         with service._lock:
             if not service._running:
@@ -333,18 +335,26 @@ class Robot:
         try:
             old.close(0.5)
         except Exception:
-            log.debug("closing a dead backend failed", exc_info=True)
+            log.debug("closing the old backend failed", exc_info=True)
         with self.cond:
             self.counts["worker_restarts"] += 1
             n = self.counts["worker_restarts"]
         durable = service.store is not None
-        log.warning("robot %s: its pipeline process died (exit code %s); started another (restart %d)%s",
-                    self.name, code, n, ", restoring it from the store" if durable else
+        log.warning("robot %s: %s; started another pipeline (restart %d)%s", self.name, why, n,
+                    ", restoring it from the store" if durable else
                     "; without a store (--data-dir, --store) its map starts over")
         if durable:
             self.restoring = True
             self.resume()
         return True
+
+    def _fenced(self, exc: BaseException) -> bool:
+        """The store refused a write: another host took this robot's lease (service/store_pg.py).
+        If this host still owns the robot (the fleet's settled view), it takes the lease back by
+        opening the store again (its pipeline restored from what the store holds)."""
+        if "zenloc fence:" not in str(exc) or self.stopping or not self.service.owns(self.name):
+            return False
+        return self._replace_backend(f"its store write was fenced off ({exc})")
 
     def _supervised(self, call: Callable, stored: Optional[float] = None):
         """``call()`` on the backend; if the process dies under it, once more on its replacement.
@@ -354,6 +364,9 @@ class Robot:
             return call()
         except WorkerFailed:
             if not self.supervise():
+                raise
+        except ServiceUnavailable as exc:
+            if not self._fenced(exc):
                 raise
         if stored is not None and self.last_scan_stamp is not None and self.last_scan_stamp >= stored:
             return None

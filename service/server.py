@@ -351,9 +351,7 @@ class ZenlocService:
             with self._lock:
                 if name in self._robots:
                     continue
-            robot = self._get_or_create(name)
-            robot.restoring = True
-            robot.request(robot.resume)
+            self._get_or_create(name)  # restored from the store on its worker, first thing
 
     def owns(self, name: str) -> bool:
         """Is this host the one that takes ``name``'s input and answers its keys?"""
@@ -496,6 +494,9 @@ class ZenlocService:
                                    f"robot {name!r} refused")
             robot = Robot(self, name, self._backend(name))
             self._robots[name] = robot
+            if self.store is not None:  # first thing on its worker: what its store holds (if anything)
+                robot.restoring = True
+                robot.requests.append(robot.resume)
             robot.start()
         log.info("new robot %s", name)
         return robot
