@@ -4,7 +4,7 @@ resume on the survivors from the store, and it is restarted (same host id: it ta
 back from the others, who flush and release).
 
     .venv/bin/python benchmarks/bench_failover.py --hosts 3 --robots 12 --kills 6 --json out.json
-        [--log intel] [--seconds 90] [--workers process|thread] [--store postgresql://...]
+        [--log intel] [--seconds 90] [--workers process|thread] [--spares N] [--store postgresql://...]
 
 Without --store a throwaway PostgreSQL cluster is started (tests/pg.py) and removed after.
 The same fleet is run twice, uninterrupted and with the kills (a fresh database each). JSON:
@@ -136,7 +136,7 @@ def _overlap(audit) -> int:
 
 
 def run_fleet(url: str, hosts: int, robots: int, kills: int, data, rel, workdir: Path, workers: str,
-              say=print, prefix: str = "robot") -> dict:
+              say=print, prefix: str = "robot", spares: int = 1) -> dict:
     from service.store_pg import fence_audit  # noqa: PLC0415
 
     port = free_port()
@@ -145,6 +145,7 @@ def run_fleet(url: str, hosts: int, robots: int, kills: int, data, rel, workdir:
     ids = [f"h{i + 1}" for i in range(hosts)]
     host = {h: Proc(["serve", "--mode", "client", "--connect", f"tcp/127.0.0.1:{port}", "--no-scouting",
                      "--store", url, "--fleet", "--host-id", h, "--lease", "1", "--workers", workers,
+                     "--spares", str(spares),
                      "--log-level", "WARNING", "--status-every", "3600"], workdir / f"{h}.log") for h in ids}
     names = [f"{prefix}{i:02d}" for i in range(robots)]
     client = ZenohSettings(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
@@ -258,7 +259,7 @@ def _inside(rel: np.ndarray, stamps: np.ndarray) -> np.ndarray:
 
 def run(hosts: int = 3, robots: int = 12, kills: int = 6, log: str = "intel", seconds: float = 90.0,
         workers: str = "process", store: str | None = None, workdir: Path | None = None, quiet: bool = False,
-        baseline: bool = True, cluster=None) -> dict:
+        baseline: bool = True, cluster=None, spares: int | None = None) -> dict:
     """``baseline=False``: the killed run only (no accuracy_ratio); ``cluster``: a ThrowawayPostgres
     to use (tests/pg.py), kept running."""
     def say(msg: str) -> None:
@@ -274,11 +275,14 @@ def run(hosts: int = 3, robots: int = 12, kills: int = 6, log: str = "intel", se
         from tests.pg import ThrowawayPostgres, pg_bin  # noqa: PLC0415
 
         cluster = ThrowawayPostgres(pg_bin())
-    out: dict = {"log": log, "seconds": seconds, "workers": workers}
+    # a host taking its share back (or over) wants a warm pipeline process per robot it gets
+    spares = -(-robots // hosts) if spares is None else spares
+    out: dict = {"log": log, "seconds": seconds, "workers": workers, "spares": spares}
     try:
         for label, k in (("uninterrupted", 0), ("killed", kills)) if baseline else (("killed", kills),):
             url = cluster.database() if cluster is not None else store
-            out[label] = run_fleet(url, hosts, robots, k, data, rel, workdir / label, workers, say, f"{label[0]}robot")
+            out[label] = run_fleet(url, hosts, robots, k, data, rel, workdir / label, workers, say, f"{label[0]}robot",
+                                   spares)
             say(f"{label}: {json.dumps(out[label])}")
     finally:
         if own:
@@ -303,9 +307,10 @@ if __name__ == "__main__":
     ap.add_argument("--seconds", type=float, default=90.0)
     ap.add_argument("--workers", choices=("process", "thread"), default="process")
     ap.add_argument("--store", help="postgresql://... (default: a throwaway cluster)")
+    ap.add_argument("--spares", type=int, help="idle pipeline processes per host (default: robots / hosts)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args()
-    res = run(a.hosts, a.robots, a.kills, a.log, a.seconds, a.workers, a.store)
+    res = run(a.hosts, a.robots, a.kills, a.log, a.seconds, a.workers, a.store, spares=a.spares)
     if a.json:
         a.json.write_text(json.dumps(res, indent=2))
     ok = (res["acked_lost"] == 0 and res["max_writers_per_robot"] <= 1 and res["kills"] == a.kills

@@ -174,8 +174,9 @@ class ZenlocService:
     (tests inject slow ones); with process workers it must be picklable (a module-level
     function or class). Without it a robot's first scan picks its pipeline
     (service/workers.py: PipelineSettings).
-    ``prewarm``: with process workers, keep one idle worker process ready (it needs ~1.5 s
-    of imports), so a new robot starts at once.
+    ``prewarm``: with process workers, keep ``spares`` idle worker processes ready (one needs
+    ~1.5 s of imports), so a new robot starts at once (a fleet host that takes over a failed
+    host's robots wants several).
     ``drain_on_stop``: process what is queued before stopping instead of discarding it.
     """
 
@@ -187,14 +188,16 @@ class ZenlocService:
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
                  localization_config: LocalizationConfig | None = None, store: str | None = None,
-                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0):
+                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0, spares: int = 1):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
             raise ValueError(f"workers must be 'process' or 'thread', not {workers!r}")
         self.workers = workers
-        self.prewarm = prewarm
-        self._spare: Optional[ProcessBackend] = None
+        self.prewarm = prewarm and spares > 0
+        self.spares = max(0, int(spares))
+        #: idle pipeline processes, imported and waiting for a robot (``spares`` of them)
+        self._spares: list[ProcessBackend] = []
         self.settings = settings if settings is not None else ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
         self.pipeline_config = pipeline_config or PipelineConfig()
         self.max_queue = max_queue
@@ -270,7 +273,7 @@ class ZenlocService:
                 where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
                 raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
         if self.workers == "process" and self.prewarm:
-            self._spare = ProcessBackend()
+            self._spares = [ProcessBackend() for _ in range(self.spares)]
         self._started_at = time.monotonic()
         self._running = True
         s = self._session
@@ -310,7 +313,7 @@ class ZenlocService:
             self._stopped = True
             self._running = False
             robots = list(self._robots.values())
-            spare, self._spare = self._spare, None
+            spares, self._spares = self._spares, []
         drain = self.drain_on_stop if drain is None else drain
         self._halt.set()
         if self.fleet is not None:
@@ -329,7 +332,7 @@ class ZenlocService:
             for robot in robots:
                 robot.close(max(1.0, deadline - time.monotonic()))
                 robot.undeclare()
-            if spare is not None:
+            for spare in spares:
                 spare.close(2.0)
             for ent in self._queryables:  # after the workers: pending trajectory queries got answered
                 self._undeclare(ent)
@@ -505,13 +508,16 @@ class ZenlocService:
         """A backend for a new robot (called with self._lock held)."""
         if self.workers == "thread":
             return RobotHost(name, self._factory)
-        backend, self._spare = self._spare, None
-        if backend is None or not backend.alive():
-            if backend is not None:
+        backend = None
+        while self._spares and backend is None:
+            backend = self._spares.pop(0)
+            if not backend.alive():
                 backend.close(0.5)
+                backend = None
+        if backend is None:
             backend = ProcessBackend()
-        if self.prewarm and len(self._robots) + 1 < self.max_robots:
-            self._spare = ProcessBackend()  # Popen returns at once; the child imports meanwhile
+        while self.prewarm and len(self._spares) < min(self.spares, self.max_robots - len(self._robots) - 1):
+            self._spares.append(ProcessBackend())  # Popen returns at once; the child imports meanwhile
         return backend.assign(name, self._factory)
 
     # -- input ---------------------------------------------------------------------------------

@@ -40,6 +40,8 @@ def serve(
         help="the PostgreSQL store's password: a file whose first line it is (never in the URL)"),
     workers: str = typer.Option("process", "--workers", help="where each robot's pipeline runs: process (its "
                                 "own, supervised: restarted from the store if it dies) or thread"),
+    spares: int = typer.Option(1, "--spares", min=0, help="idle pipeline processes kept imported and ready "
+                               "(a fleet host taking over a failed host's robots wants several)"),
     fleet: bool = typer.Option(False, "--fleet", help="one of several hosts on the --store postgresql:// "
                                "database: robots are shared out over the live hosts (rendezvous hashing)"),
     host_id: Optional[str] = typer.Option(None, "--host-id", help="this host's name in the fleet "
@@ -125,7 +127,7 @@ def serve(
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
                                max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
                                data_dir=cfg.data_dir, store=cfg.store, map_file=cfg.map,
-                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers,
+                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers, spares=spares,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
