@@ -15,7 +15,7 @@ umask 077  # the directory is the owner's alone; the files in it are readable fo
 mkdir -p "$dir"
 users="$dir/users.txt"
 : > "$users"
-for account in zenloc "${robots[@]}"; do
+for account in zenloc operator "${robots[@]}"; do  # operator: zenloc status, dashboards
   pw="$(openssl rand -hex 24)"
   printf '%s\n' "$pw" > "$dir/$account.pw"
   printf '%s:%s\n' "$account" "$pw" >> "$users"
@@ -26,4 +26,4 @@ hosts=(--host router --host localhost --host 127.0.0.1 --host "$(hostname)")
 for h in ${ZENLOC_CERT_HOSTS:-}; do hosts+=(--host "$h"); done
 "$zenloc" certs "$dir" "${hosts[@]}" > /dev/null
 chmod 644 "$dir"/*.pem "$dir"/*.pw "$dir"/users.txt "$dir"/router.key  # read by the containers' user
-echo "secrets in $dir: accounts zenloc ${robots[*]}; CA $dir/ca.pem; store password $dir/store.pw"
+echo "secrets in $dir: accounts zenloc operator ${robots[*]}; CA $dir/ca.pem; store password $dir/store.pw"

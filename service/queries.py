@@ -55,17 +55,18 @@ class QueryHandlers:
         self.service = service
 
     def declare(self, session: zenoh.Session) -> list:
-        """Every queryable, zenloc/status last: a robot that sees zenloc/status answer knows
-        everything else is declared (declarations travel in order)."""
+        """Every queryable, zenloc/<robot>/status and zenloc/status last: a robot that sees its
+        status answer knows everything else is declared (declarations travel in order)."""
         return [session.declare_queryable(key, handler) for key, handler in (
             (keys.POSE_QUERY_ALL, self._on_pose_query),
             (keys.TF_QUERY_ALL, self._on_tf_query),
             (keys.TRAJECTORY_QUERY_ALL, self._on_trajectory_query),
-            (keys.ROBOT_STATUS_ALL, self._on_robot_status_query),
             (keys.MAP_QUERY_ALL, self._on_map_query),
             (keys.RELOCALIZE_QUERY_ALL, self._on_relocalize_query),
             (keys.EXPLORE_QUERY_ALL, self._on_explore_query),
             (keys.PLAN_QUERY_ALL, self._on_plan_query),
+            # the last two: what a robot (its own status) or an operator waits for
+            (keys.ROBOT_STATUS_ALL, self._on_robot_status_query),
             (keys.status(), self._on_status_query),
         )]
 

@@ -80,7 +80,8 @@ def test_compose_mounts_only_secrets_that_make_secrets_makes(compose, secrets):
 
 def test_made_secrets_are_consistent(secrets):
     users = read_users(secrets / "users.txt")
-    assert AccessControl.from_users(secrets / "users.txt").robots == ["r1"]
+    access = AccessControl.from_users(secrets / "users.txt")
+    assert access.robots == ["r1"] and access.operators == ["operator"]
     for account, password in users.items():
         assert (secrets / f"{account}.pw").read_text().strip() == password
         assert len(password) >= 32
