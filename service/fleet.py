@@ -79,12 +79,20 @@ class Fleet:
         self._lock = threading.Lock()
         self._hosts: set[str] = {self.host_id}   # as the liveliness samples say, moment by moment
         self._view: set[str] = {self.host_id}    # settled: what ownership is computed from
+        self.gone: set[str] = set()               # hosts that left at the last change
         self._changed = threading.Event()
         self._halt = threading.Event()
         self._token = None
         self._sub = None
         self._thread: Optional[threading.Thread] = None
         self.changes = 0
+        self.previous: set[str] = set(self._view)
+
+    def previous_owner_gone(self, robot: str) -> bool:
+        """Did ``robot``'s owner before the last change leave (not hand it over alive)?"""
+        with self._lock:
+            before = owner_of(robot, self.previous)
+            return before is not None and before in self.gone
 
     # -- membership ---------------------------------------------------------------------------
     @property
@@ -150,6 +158,8 @@ class Fleet:
             with self._lock:
                 if self._view == self._hosts:
                     continue  # it came back as it was
+                self.gone = self._view - self._hosts
+                self.previous = set(self._view)
                 self._view = set(self._hosts)
             self.changes += 1
             try:

@@ -104,6 +104,9 @@ class Robot:
         #: the last scan of the store it was restored from: a scan up to it that comes again (sent
         #: to two hosts while they changed owners, or resent after a crash) is acked, not redone
         self.stored_through: Optional[float] = None
+        #: (stamp, seq) of the last scan processed: the same scan again (resent: its ack was lost
+        #: with a closed session) is acked, not processed twice (a log's scans may share a stamp)
+        self.last_scan_key: Optional[tuple] = None
         self.pipeline = Counters()  # the pipeline's counters after its last scan (keyframes, loops, fix)
 
         self.snap_lock = threading.Lock()  # the pose queryable's view, never held for long
@@ -176,7 +179,8 @@ class Robot:
         try:
             msg = wire.decode(payload, expected=ODOMETRY_TYPES if kind == "odom" else SCAN_TYPES) \
                 if isinstance(payload, bytes) else payload
-            if kind == "scan" and self.stored_through is not None and msg.stamp <= self.stored_through:
+            if kind == "scan" and ((self.stored_through is not None and msg.stamp <= self.stored_through)
+                                   or self.last_scan_key == (msg.stamp, msg.seq)):
                 with self.cond:
                     self.counts["scans_already_stored"] += 1
                 self.service._ack(self.name, msg, accepted=True, processing_ms=0.0)
@@ -430,6 +434,7 @@ class Robot:
         with self.cond:
             self.counts["scans_processed"] += 1
             self.last_scan_stamp = msg.stamp
+            self.last_scan_key = (msg.stamp, msg.seq)
             self.pipeline = counters
         self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out.processing_ms)
 

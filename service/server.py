@@ -24,6 +24,7 @@ Embedding::
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -506,8 +507,13 @@ class ZenlocService:
 
     def _backend(self, name: str):
         """A backend for a new robot (called with self._lock held)."""
+        factory = self._factory
+        if self.fleet is not None and isinstance(factory, PipelineSettings) and self.fleet.previous_owner_gone(name):
+            # its previous owner's host is gone: an orphaned pipeline of it may still hold the
+            # robot's lock; its database sessions are ended after a moment rather than waited for
+            factory = dataclasses.replace(factory, terminate_after=0.5)
         if self.workers == "thread":
-            return RobotHost(name, self._factory)
+            return RobotHost(name, factory)
         backend = None
         while self._spares and backend is None:
             backend = self._spares.pop(0)
@@ -518,7 +524,7 @@ class ZenlocService:
             backend = ProcessBackend()
         while self.prewarm and len(self._spares) < min(self.spares, self.max_robots - len(self._robots) - 1):
             self._spares.append(ProcessBackend())  # Popen returns at once; the child imports meanwhile
-        return backend.assign(name, self._factory)
+        return backend.assign(name, factory)
 
     # -- input ---------------------------------------------------------------------------------
     def _on_input(self, sample: zenoh.Sample) -> None:

@@ -120,15 +120,17 @@ def describe(target: str | Path) -> str:
 
 
 def open_store(target: str | Path, robot: str, *, holder: Optional[str] = None,
-               lock_timeout: float = 10.0, steal: bool = False) -> MapStore:
+               lock_timeout: float = 10.0, steal: bool = False, terminate_after: Optional[float] = None) -> MapStore:
     """The store of ``robot`` in ``target`` (a directory or a postgresql:// URL), created if new,
     locked for this writer, migrated to this zenloc's schema. ``holder`` names the writer in
     PostgreSQL's lease and fence audit (default: host:pid); ``steal`` (PostgreSQL): after
-    ``lock_timeout`` take the lease from a writer still holding the lock (it is fenced off)."""
+    ``lock_timeout`` take the lease from a writer still holding the lock (it is fenced off);
+    ``terminate_after`` (PostgreSQL): the previous writer is known dead: end its sessions then."""
     if is_url(target):
         from service.store_pg import PostgresStore  # noqa: PLC0415 (psycopg only when used)
 
-        return PostgresStore(str(target), robot, holder=holder, lock_timeout=lock_timeout, steal=steal)
+        return PostgresStore(str(target), robot, holder=holder, lock_timeout=lock_timeout, steal=steal,
+                             terminate_after=terminate_after)
     Path(target).mkdir(parents=True, exist_ok=True)
     return SQLiteStore(robot_store_path(target, robot), robot, lock_timeout=lock_timeout)
 

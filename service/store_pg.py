@@ -172,17 +172,21 @@ class PostgresStore:
     """One robot's store in a PostgreSQL database: its lock, its lease, its rows."""
 
     def __init__(self, url: str, robot: str, *, holder: Optional[str] = None, lock_timeout: float = 10.0,
-                 steal: bool = False):
+                 steal: bool = False, terminate_after: Optional[float] = None):
         """``steal``: when the advisory lock is still held after ``lock_timeout`` (a writer that is
         alive but was declared gone: a partitioned host), take the lease all the same; the old
-        writer's next write is then refused by the fence."""
+        writer's next write is then refused by the fence. ``terminate_after``: the previous
+        writer's host is known dead (a fleet saw it go): after this many seconds end its
+        database sessions on this robot (its orphaned pipeline may still hold the lock), which
+        drops the lock and its uncommitted transaction at once."""
         self.url, self.robot = url, robot
         self.holder = holder or default_holder()
         self.path = f"{describe(url)} robot {robot}"  # what messages name
-        self.conn: Optional[psycopg.Connection] = _connect(url)
+        self.conn: Optional[psycopg.Connection] = _connect(url, application_name=f"zenloc {self.holder} {robot}"[:63])
+        self.terminated = 0
         try:
             _ensure_schema(url, self.conn)
-            self.locked = self._lock(lock_timeout, steal)
+            self.locked = self._lock(lock_timeout, steal, terminate_after)
             with self.conn.transaction():
                 self.conn.execute("INSERT INTO robots (robot) VALUES (%s) ON CONFLICT DO NOTHING", (robot,))
                 self.epoch = self.conn.execute(
@@ -193,11 +197,18 @@ class PostgresStore:
             self.close()
             raise
 
-    def _lock(self, timeout: float, steal: bool) -> bool:
+    def _lock(self, timeout: float, steal: bool, terminate_after: Optional[float] = None) -> bool:
         # A worker of a killed host can still be finishing its last scan: wait for it.
-        deadline = time.monotonic() + timeout
+        t0 = time.monotonic()
+        deadline = t0 + timeout
         while not self.conn.execute("SELECT pg_try_advisory_lock(hashtext('zenloc:' || %s))",
                                     (self.robot,)).fetchone()[0]:
+            if terminate_after is not None and not self.terminated and time.monotonic() - t0 >= terminate_after:
+                self.terminated = sum(ok for (ok,) in self.conn.execute(
+                    "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE pid <> pg_backend_pid() "
+                    "AND application_name LIKE 'zenloc %%' AND split_part(application_name, ' ', 3) = %s",
+                    (self.robot,)).fetchall()) or -1
+                continue
             if time.monotonic() > deadline:
                 if steal:
                     return False

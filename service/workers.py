@@ -61,6 +61,7 @@ class PipelineSettings:
     holder: Optional[str] = None        # this host's name in a PostgreSQL store's leases (default host:pid)
     lock_timeout: float = 10.0          # how long a new writer waits for the robot's previous one
     steal: bool = False                 # fleet: then take the PostgreSQL lease all the same (fenced)
+    terminate_after: Optional[float] = None  # fleet, the previous owner's host is gone: end its sessions
 
     @property
     def store_target(self) -> Optional[str]:
@@ -125,7 +126,8 @@ class RobotHost:
         from service.store import describe, open_store  # noqa: PLC0415
 
         f = self.factory
-        self.store = open_store(target, self.name, holder=f.holder, lock_timeout=f.lock_timeout, steal=f.steal)
+        self.store = open_store(target, self.name, holder=f.holder, lock_timeout=f.lock_timeout, steal=f.steal,
+                                terminate_after=f.terminate_after)
         path = describe(target)
         stored = self.store.load()
         if stored.scans:

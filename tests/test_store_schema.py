@@ -99,3 +99,23 @@ def test_a_taken_over_writer_is_fenced_off_by_the_database(pg_url):
     audit = fence_audit(pg_url)
     assert [(r, e, h, s) for r, e, h, s, _ in audit] == [("r", 1, "host-a", 0.0), ("r", 2, "host-b", 1.0)]
     np.testing.assert_array_less(audit[0][4], audit[1][4] + 1e-9)
+
+
+def test_the_sessions_of_a_dead_hosts_orphan_are_ended_to_take_over(pg_url):
+    """A fleet host whose previous owner is gone does not wait out the orphaned pipeline that
+    still holds the robot's lock: its database sessions are ended, the lock and its open
+    transaction go with them, and the orphan cannot write again."""
+    from proto.errors import ServiceUnavailable
+    from service.store_pg import PostgresStore
+
+    orphan = open_store(pg_url, "r", holder="dead-host")
+    orphan.append(_batch(0))
+    t = __import__("time").monotonic()
+    b = PostgresStore(pg_url, "r", holder="host-b", lock_timeout=10.0, terminate_after=0.2)
+    assert b.locked and b.terminated == 1 and __import__("time").monotonic() - t < 5
+    with pytest.raises(ServiceUnavailable):
+        orphan.append(_batch(1))
+    b.append(_batch(1))
+    assert [s.stamp for s in b.load().scans] == [0.0, 1.0]
+    orphan.close()
+    b.close()

@@ -74,3 +74,20 @@ def test_a_killed_pipeline_process_restarts_from_the_store_and_loses_nothing(har
     assert {round(a.stamp, 6) for a in got} <= held and len(traj.stamps) == 30
     st = status_of(h, "r")
     assert st.worker_restarts == 2 and st.scans_processed == 30
+
+
+def test_a_resent_scan_is_acked_not_processed_twice(harness):
+    """A robot whose ack was lost (its session closed) sends its last scan again: acked, not
+    added twice; another scan with the same stamp but its own seq is a scan of its own."""
+    h = harness()
+    acks = h.collect(keys.ack("r"), ScanAck)
+    h.send("r", odom(0))
+    h.send("r", scan(1, seq=1))
+    h.send("r", scan(1, seq=1))       # the same again
+    h.send("r", scan(1, seq=2))       # a log's second scan at that stamp
+    got = acks.wait_count(3, timeout=30)
+    assert [(a.seq, a.accepted) for a in got] == [(1, True), (1, True), (2, True)]
+    h.idle(10, r=4)
+    assert status_of(h, "r").scans_processed == 2
+    ok, traj = h.get_one(keys.trajectory("r"), timeout=10)
+    assert ok and len(traj.stamps) == 2
