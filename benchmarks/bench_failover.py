@@ -175,7 +175,8 @@ def run_fleet(url: str, hosts: int, robots: int, kills: int, data, rel, workdir:
                             acked[name][a.seq] = a.stamp
                             ack_at[name].append(time.monotonic())
 
-                while True:
+                failures = 0
+                while failures < 5:
                     try:
                         with open_session(client) as s, s.declare_subscriber(keys.ack(name), on_ack):
                             results[name] = replay_carmen(s, name, data, resume=True, timeout=ACK_TIMEOUT,
@@ -183,8 +184,11 @@ def run_fleet(url: str, hosts: int, robots: int, kills: int, data, rel, workdir:
                             return
                     except ServiceUnavailable:
                         time.sleep(0.2)
-                    except ZenlocError as exc:  # anything else: recorded, the robot tries again
+                    except ZenlocError as exc:  # anything else: recorded, tried again, given up after 5
+                        failures += 1
                         say(f"{name}: {type(exc).__name__}: {exc}")
+                        with lock:
+                            row.setdefault("robot_errors", []).append(f"{name}: {exc}"[:300])
                         time.sleep(0.5)
 
             t0 = time.monotonic()

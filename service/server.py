@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -273,6 +274,8 @@ class ZenlocService:
             except zenoh.ZError as exc:
                 where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
                 raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
+        if self.store is not None and is_url(self.store):
+            os.environ["ZENLOC_WORKER_STORE"] = "postgresql"  # pipeline processes import psycopg up front
         if self.workers == "process" and self.prewarm:
             self._spares = [ProcessBackend() for _ in range(self.spares)]
         self._started_at = time.monotonic()
@@ -399,7 +402,15 @@ class ZenlocService:
     def _supervise(self) -> None:
         """Every SUPERVISE_EVERY s: a robot whose pipeline process died gets another at once, on
         its worker (Robot.supervise), even when no message comes to find out."""
+        last_spawn = 0.0
         while not self._halt.wait(self.SUPERVISE_EVERY):
+            now = time.monotonic()
+            if self.prewarm and now - last_spawn > 2.0:
+                with self._lock:
+                    if self._running and len(self._spares) < min(self.spares,
+                                                                 self.max_robots - len(self._robots) - 1):
+                        self._spares.append(ProcessBackend())
+                        last_spawn = now
             for robot in self.robot_list():
                 try:
                     if not robot.restart_requested and robot.backend_dead():
@@ -522,8 +533,10 @@ class ZenlocService:
                 backend = None
         if backend is None:
             backend = ProcessBackend()
-        while self.prewarm and len(self._spares) < min(self.spares, self.max_robots - len(self._robots) - 1):
+        if self.prewarm and not self._spares and len(self._robots) + 1 < self.max_robots:
             self._spares.append(ProcessBackend())  # Popen returns at once; the child imports meanwhile
+        # the rest is refilled by the supervisor, one at a time: a host taking over many robots at
+        # once spends its CPU on restoring them, not on importing spares
         return backend.assign(name, factory)
 
     # -- input ---------------------------------------------------------------------------------

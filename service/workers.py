@@ -326,6 +326,11 @@ def worker_entry() -> None:
     except OSError:
         pass
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s zenloc worker: %(message)s")
+    if os.environ.get("ZENLOC_WORKER_STORE") == "postgresql":  # a spare: ready for its robot's store too
+        try:
+            import service.store_pg  # noqa: F401, PLC0415
+        except ImportError:
+            pass
     conn = Connection(int(sys.argv[1]))
     try:
         name, factory = conn.recv()
