@@ -129,7 +129,7 @@ def test_no_login_no_connection(lan):
 def test_a_robot_cannot_publish_into_another_robots_keys(lan):
     login = lan["login"]
     with open_session(login("zenloc")) as admin, open_session(login("r1")) as r1, open_session(login("r3")) as r3:
-        wait_for_service(r1, 30)
+        wait_for_service(r1, 30, robot="r1")  # a robot may not read zenloc/status
         spoofed = Collector(admin, keys.pose("r3"))
         stamp = 2_000_000_000.0
         odom = wire.encode(Odometry2D(stamp=stamp, x=1.0, y=2.0, theta=0.0))
@@ -223,7 +223,7 @@ def test_robots_connecting_to_the_service_directly_get_the_same_rules(tmp_path):
     r1_login = ZenohSettings(mode="client", connect=[endpoint], user="r1", password_file=tmp_path / "r1.pw")
     with ZenlocService(served, workers="thread") as service, open_session(r1_login) as r1:
         assert not _can_open(ZenohSettings(mode="client", connect=[endpoint]))
-        wait_for_service(r1, 10)
+        wait_for_service(r1, 10, robot="r1")
         r1.put(keys.odom("r2"), wire.encode(odom(0)), congestion_control=BLOCK)
         r1.put(keys.odom("r1"), wire.encode(odom(0)), congestion_control=BLOCK)
         assert wait_until(lambda: "r1" in service.robots, 5)
