@@ -24,7 +24,9 @@ Embedding::
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -46,7 +48,8 @@ from proto.names import is_valid_name
 from proto.registry import ODOMETRY_TYPES, SCAN_TYPES
 from service.queries import QueryHandlers
 from service.robot import Robot
-from service.store import read_map, stored_robots
+from service.fleet import Fleet, default_host_id
+from service.store import is_url, read_map, stored_robots
 from service.workers import Factory, PipelineSettings, ProcessBackend, RobotHost
 
 __all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
@@ -86,8 +89,15 @@ class ServiceConfig(BaseModel):
                     "is refused (stamp_jump), because once taken every later message would be 'time going "
                     "backwards'")
     status_every: float = Field(30.0, gt=0, description="seconds between status log lines")
+    fleet: bool = Field(False, description="one of several hosts sharing the PostgreSQL store: robots owned by "
+                                           "rendezvous hashing over the live hosts (zenoh liveliness)")
+    host_id: Optional[str] = Field(None, description="this host's name in the fleet and the store's leases "
+                                                     "(default: hostname-pid)")
     data_dir: Optional[str] = Field(None, description="durable store directory: one DIR/<robot>.zlmap per robot, "
                                                       "written before each scan is acked, resumed on start")
+    store: Optional[str] = Field(None, description="durable store: a directory (SQLite, as data_dir) or a "
+                                                   "postgresql://user@host/db URL (PostgreSQL, for several "
+                                                   "hosts); written before each scan is acked, resumed on start")
     map: Optional[str] = Field(None, description="a saved map (zenloc map save): every robot localizes on it, "
                                                  "frozen, instead of mapping")
     localization: LocalizationConfig = LocalizationConfig()
@@ -166,8 +176,9 @@ class ZenlocService:
     (tests inject slow ones); with process workers it must be picklable (a module-level
     function or class). Without it a robot's first scan picks its pipeline
     (service/workers.py: PipelineSettings).
-    ``prewarm``: with process workers, keep one idle worker process ready (it needs ~1.5 s
-    of imports), so a new robot starts at once.
+    ``prewarm``: with process workers, keep ``spares`` idle worker processes ready (one needs
+    ~1.5 s of imports), so a new robot starts at once (a fleet host that takes over a failed
+    host's robots wants several).
     ``drain_on_stop``: process what is queued before stopping instead of discarding it.
     """
 
@@ -178,14 +189,17 @@ class ZenlocService:
                  pipeline_factory: Callable[[str], object] | None = None,
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
-                 localization_config: LocalizationConfig | None = None):
+                 localization_config: LocalizationConfig | None = None, store: str | None = None,
+                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0, spares: int = 1):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
             raise ValueError(f"workers must be 'process' or 'thread', not {workers!r}")
         self.workers = workers
-        self.prewarm = prewarm
-        self._spare: Optional[ProcessBackend] = None
+        self.prewarm = prewarm and spares > 0
+        self.spares = max(0, int(spares))
+        #: idle pipeline processes, imported and waiting for a robot (``spares`` of them)
+        self._spares: list[ProcessBackend] = []
         self.settings = settings if settings is not None else ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
         self.pipeline_config = pipeline_config or PipelineConfig()
         self.max_queue = max_queue
@@ -194,10 +208,22 @@ class ZenlocService:
         self.max_stamp_jump = max_stamp_jump
         self.drain_on_stop = drain_on_stop
         self.stop_timeout = stop_timeout
-        self.data_dir = data_dir
+        if store is not None and data_dir is not None and str(store) != str(data_dir):
+            raise BadInput("--store and --data-dir name two stores: give one")
+        #: where durable robots are kept: a directory (SQLite) or a postgresql:// URL, or None
+        self.store = None if store is None and data_dir is None else str(store if store is not None else data_dir)
+        self.data_dir = self.store if self.store is not None and not is_url(self.store) else None
         self.map_file = map_file
-        if data_dir is not None and map_file is not None:
-            raise BadInput("--map and --data-dir exclude each other: robots localizing on a frozen map "
+        #: several hosts on one PostgreSQL store (service/fleet.py): robots owned by rendezvous hashing
+        self.fleet: Optional[Fleet] = None
+        if fleet:
+            if self.store is None or not is_url(self.store):
+                raise BadInput("--fleet needs a PostgreSQL store (--store postgresql://...) that every host shares")
+            self.fleet = Fleet(holder or default_host_id(), self._rebalance)
+            holder = self.fleet.host_id
+        self.holder = holder
+        if self.store is not None and map_file is not None:
+            raise BadInput("--map and --data-dir (--store) exclude each other: robots localizing on a frozen map "
                            "add nothing to it, so there is nothing to store")
         if map_file is not None:
             map_info = read_map(map_file)  # fail now, not in each robot's worker
@@ -207,7 +233,8 @@ class ZenlocService:
                      map_info.robot)
         self._factory: Factory = pipeline_factory or PipelineSettings(
             self.pipeline_config, localization_config or LocalizationConfig(),
-            None if map_file is None else str(map_file), None if data_dir is None else str(data_dir))
+            None if map_file is None else str(map_file), store=self.store, holder=holder,
+            lock_timeout=lock_timeout, steal=fleet)
         self.queries = QueryHandlers(self)
         self._session = session
         self._owns_session = session is None
@@ -221,6 +248,8 @@ class ZenlocService:
         self._started_at: Optional[float] = None
         self._running = False
         self._stopped = False
+        self._halt = threading.Event()  # stops the supervisor thread
+        self._supervisor: Optional[threading.Thread] = None
 
     # -- lifecycle -----------------------------------------------------------------------------
     @property
@@ -245,8 +274,10 @@ class ZenlocService:
             except zenoh.ZError as exc:
                 where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
                 raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
+        if self.store is not None and is_url(self.store):
+            os.environ["ZENLOC_WORKER_STORE"] = "postgresql"  # pipeline processes import psycopg up front
         if self.workers == "process" and self.prewarm:
-            self._spare = ProcessBackend()
+            self._spares = [ProcessBackend() for _ in range(self.spares)]
         self._started_at = time.monotonic()
         self._running = True
         s = self._session
@@ -256,10 +287,10 @@ class ZenlocService:
                     Path(self.data_dir).mkdir(parents=True, exist_ok=True)
                 except OSError as exc:
                     raise DataError(f"cannot use data directory {self.data_dir}: {exc}") from None
-                for name in stored_robots(self.data_dir):  # every stored robot is back before input flows
-                    robot = self._get_or_create(name)
-                    robot.restoring = True
-                    robot.request(robot.resume)
+            if self.fleet is not None:
+                self.fleet.start(s)  # the live hosts first: they say which stored robots are ours
+            if self.store is not None:
+                self._restore_stored()  # every stored robot (of ours) is back before input flows
             # Input first, zenloc/status last: a robot that sees zenloc/status answer
             # knows everything else is declared (declarations travel in order).
             # One subscriber for odometry and scans: zenoh-python runs each callback subscriber
@@ -268,6 +299,9 @@ class ZenlocService:
             origin = zenoh.Locality.REMOTE if self._owns_session else zenoh.Locality.ANY
             self._subscribers.append(s.declare_subscriber(INPUT_ALL, self._on_input, allowed_origin=origin))
             self._queryables.extend(self.queries.declare(s))
+            if self.workers == "process":
+                self._supervisor = threading.Thread(target=self._supervise, name="zenloc-supervisor", daemon=True)
+                self._supervisor.start()
         except BaseException:
             self.stop()
             raise
@@ -283,8 +317,11 @@ class ZenlocService:
             self._stopped = True
             self._running = False
             robots = list(self._robots.values())
-            spare, self._spare = self._spare, None
+            spares, self._spares = self._spares, []
         drain = self.drain_on_stop if drain is None else drain
+        self._halt.set()
+        if self.fleet is not None:
+            self.fleet.stop()  # the others take this host's robots over once it has let them go
         try:
             for ent in self._subscribers:  # no new input
                 self._undeclare(ent)
@@ -299,7 +336,7 @@ class ZenlocService:
             for robot in robots:
                 robot.close(max(1.0, deadline - time.monotonic()))
                 robot.undeclare()
-            if spare is not None:
+            for spare in spares:
                 spare.close(2.0)
             for ent in self._queryables:  # after the workers: pending trajectory queries got answered
                 self._undeclare(ent)
@@ -312,6 +349,77 @@ class ZenlocService:
                 except Exception:
                     log.debug("session close failed", exc_info=True)
             log.info("zenloc service stopped")
+
+    def _restore_stored(self) -> None:
+        """Every stored robot this host owns and does not run yet: made now, restored on its worker."""
+        for name in stored_robots(self.store):
+            if self.fleet is not None and not self.fleet.owns(name):
+                continue
+            with self._lock:
+                if name in self._robots:
+                    continue
+            self._get_or_create(name)  # restored from the store on its worker, first thing
+
+    def owns(self, name: str) -> bool:
+        """Is this host the one that takes ``name``'s input and answers its keys?"""
+        return self.fleet is None or self.fleet.owns(name)
+
+    def _rebalance(self) -> None:
+        """The live hosts changed (service/fleet.py): let go of the robots another host owns now
+        (flushed: their queue drained and acked, their store closed), take up the stored ones
+        this host owns now."""
+        if not self._running:
+            return
+        with self._lock:
+            running = dict(self._robots)
+        gone = [(n, r) for n, r in running.items() if not self.fleet.owns(n)]
+        threads = [threading.Thread(target=self._release, args=item, daemon=True) for item in gone]
+        for t in threads:  # in parallel: a new owner waits for each of them
+            t.start()
+        try:
+            self._restore_stored()
+        except ZenlocError as exc:
+            log.error("fleet: cannot restore this host's robots: %s", exc)
+        for t in threads:
+            t.join()
+        log.info("fleet: host %s runs %d robots (%d handed over) of live hosts %s", self.fleet.host_id,
+                 len(self.robots), len(gone), ", ".join(self.fleet.hosts))
+
+    def _release(self, name: str, robot: Robot) -> None:
+        with self._lock:
+            if self._robots.get(name) is robot:
+                del self._robots[name]
+        robot.stop(discard=False)          # flush: what it queued is processed, stored and acked
+        robot.thread.join(self.stop_timeout)
+        try:
+            robot.close(5.0)               # the store closes: its lock goes, the new owner restores
+        finally:
+            robot.undeclare()
+        log.warning("fleet: robot %s handed over to host %s", name, self.fleet.owner(name))
+
+    SUPERVISE_EVERY = 0.2
+
+    def _supervise(self) -> None:
+        """Every SUPERVISE_EVERY s: a robot whose pipeline process died gets another at once, on
+        its worker (Robot.supervise), even when no message comes to find out."""
+        last_spawn = 0.0
+        while not self._halt.wait(self.SUPERVISE_EVERY):
+            now = time.monotonic()
+            if self.prewarm and now - last_spawn > 2.0:
+                with self._lock:
+                    if self._running and len(self._spares) < min(self.spares,
+                                                                 self.max_robots - len(self._robots) - 1):
+                        self._spares.append(ProcessBackend())
+                        last_spawn = now
+            for robot in self.robot_list():
+                try:
+                    if not robot.restart_requested and robot.backend_dead():
+                        robot.restart_requested = True
+                        robot.request(robot.supervise)
+                except ServiceUnavailable:
+                    pass
+                except Exception:
+                    log.exception("robot %s: supervision failed", robot.name)
 
     @staticmethod
     def _undeclare(ent) -> None:
@@ -401,22 +509,35 @@ class ZenlocService:
                                    f"robot {name!r} refused")
             robot = Robot(self, name, self._backend(name))
             self._robots[name] = robot
+            if self.store is not None:  # first thing on its worker: what its store holds (if anything)
+                robot.restoring = True
+                robot.requests.append(robot.resume)
             robot.start()
         log.info("new robot %s", name)
         return robot
 
     def _backend(self, name: str):
         """A backend for a new robot (called with self._lock held)."""
+        factory = self._factory
+        if self.fleet is not None and isinstance(factory, PipelineSettings) and self.fleet.previous_owner_gone(name):
+            # its previous owner's host is gone: an orphaned pipeline of it may still hold the
+            # robot's lock; its database sessions are ended after a moment rather than waited for
+            factory = dataclasses.replace(factory, terminate_after=0.5)
         if self.workers == "thread":
-            return RobotHost(name, self._factory)
-        backend, self._spare = self._spare, None
-        if backend is None or not backend.alive():
-            if backend is not None:
+            return RobotHost(name, factory)
+        backend = None
+        while self._spares and backend is None:
+            backend = self._spares.pop(0)
+            if not backend.alive():
                 backend.close(0.5)
+                backend = None
+        if backend is None:
             backend = ProcessBackend()
-        if self.prewarm and len(self._robots) + 1 < self.max_robots:
-            self._spare = ProcessBackend()  # Popen returns at once; the child imports meanwhile
-        return backend.assign(name, self._factory)
+        if self.prewarm and not self._spares and len(self._robots) + 1 < self.max_robots:
+            self._spares.append(ProcessBackend())  # Popen returns at once; the child imports meanwhile
+        # the rest is refilled by the supervisor, one at a time: a host taking over many robots at
+        # once spends its CPU on restoring them, not on importing spares
+        return backend.assign(name, factory)
 
     # -- input ---------------------------------------------------------------------------------
     def _on_input(self, sample: zenoh.Sample) -> None:
@@ -435,6 +556,8 @@ class ZenlocService:
         name = _robot_chunk(key)
         msg = data = None
         unread = False
+        if name is not None and not self.owns(name):
+            return  # another host's robot: its owner takes (and answers) it
         try:
             with self._lock:
                 robot = self._robots.get(name) if name is not None else None

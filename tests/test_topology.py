@@ -25,7 +25,8 @@ from tests.test_service_support import Collector, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
-ACCOUNTS = {"zenloc": "service-secret", "r1": "r1-secret", "r2": "r2-secret", "r3": "r3-secret"}
+ACCOUNTS = {"zenloc": "service-secret", "r1": "r1-secret", "r2": "r2-secret", "r3": "r3-secret",
+            "operator": "operator-secret"}
 
 
 def _zenloc(*args: str, log: Path) -> subprocess.Popen:
@@ -128,7 +129,7 @@ def test_no_login_no_connection(lan):
 def test_a_robot_cannot_publish_into_another_robots_keys(lan):
     login = lan["login"]
     with open_session(login("zenloc")) as admin, open_session(login("r1")) as r1, open_session(login("r3")) as r3:
-        wait_for_service(r1, 30)
+        wait_for_service(r1, 30, robot="r1")  # a robot may not read zenloc/status
         spoofed = Collector(admin, keys.pose("r3"))
         stamp = 2_000_000_000.0
         odom = wire.encode(Odometry2D(stamp=stamp, x=1.0, y=2.0, theta=0.0))
@@ -150,6 +151,26 @@ def test_a_robot_cannot_publish_into_another_robots_keys(lan):
         with pytest.raises(ServiceUnavailable):
             query_one(r1, keys.pose("r3"), PoseEstimate2D, 2)
         assert query_one(r3, keys.pose("r3"), PoseEstimate2D, 10).x == pytest.approx(1.0)
+
+
+def test_the_fleet_status_needs_an_operator_login(lan):
+    """zenloc/status names every robot: a robot's login gets no answer (the router drops the
+    query), an operator's does; an operator publishes nothing a service would take."""
+    from client.robot import fleet_status
+
+    login = lan["login"]
+    with open_session(login("r1")) as r1, open_session(login("operator")) as op, \
+            open_session(login("zenloc")) as admin:
+        wait_for_service(r1, 30, robot="r1")    # what a robot may ask: its own status key
+        with pytest.raises(ServiceUnavailable):
+            query_one(r1, keys.status(), ServiceStatus, 2)
+        st, hosts = fleet_status(op, 10)
+        assert hosts == 1 and isinstance(st, ServiceStatus)
+        assert query_one(op, keys.robot_status("r1"), RobotStatus, 10).name == "r1"   # every robot's keys
+        before = _odom_received(admin, "opsbot")
+        op.put(keys.odom("opsbot"), wire.encode(Odometry2D(stamp=2_000_000_100.0, x=0.0, y=0.0, theta=0.0)))
+        time.sleep(1.0)
+        assert before == _odom_received(admin, "opsbot") == 0
 
 
 def _odom_received(session, robot: str) -> int:
@@ -202,7 +223,7 @@ def test_robots_connecting_to_the_service_directly_get_the_same_rules(tmp_path):
     r1_login = ZenohSettings(mode="client", connect=[endpoint], user="r1", password_file=tmp_path / "r1.pw")
     with ZenlocService(served, workers="thread") as service, open_session(r1_login) as r1:
         assert not _can_open(ZenohSettings(mode="client", connect=[endpoint]))
-        wait_for_service(r1, 10)
+        wait_for_service(r1, 10, robot="r1")
         r1.put(keys.odom("r2"), wire.encode(odom(0)), congestion_control=BLOCK)
         r1.put(keys.odom("r1"), wire.encode(odom(0)), congestion_control=BLOCK)
         assert wait_until(lambda: "r1" in service.robots, 5)

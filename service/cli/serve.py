@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 from pathlib import Path
@@ -31,6 +32,22 @@ def serve(
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="keep every robot's map in DIR "
                                             "(written before each scan is acked; resumed on restart)"),
+    store: Optional[str] = typer.Option(None, "--store", envvar="ZENLOC_STORE",
+                                        help="durable store: a directory (SQLite, as --data-dir) or "
+                                        "postgresql://USER@HOST/DB (PostgreSQL: several hosts share it)"),
+    store_password_file: Optional[Path] = typer.Option(
+        None, "--store-password-file", envvar="ZENLOC_STORE_PASSWORD_FILE",
+        help="the PostgreSQL store's password: a file whose first line it is (never in the URL)"),
+    workers: str = typer.Option("process", "--workers", help="where each robot's pipeline runs: process (its "
+                                "own, supervised: restarted from the store if it dies) or thread"),
+    spares: int = typer.Option(1, "--spares", min=0, help="idle pipeline processes kept imported and ready "
+                               "(a fleet host taking over a failed host's robots wants several)"),
+    fleet: bool = typer.Option(False, "--fleet", help="one of several hosts on the --store postgresql:// "
+                               "database: robots are shared out over the live hosts (rendezvous hashing)"),
+    host_id: Optional[str] = typer.Option(None, "--host-id", help="this host's name in the fleet "
+                                          "(default: hostname-pid)"),
+    lease: Optional[float] = typer.Option(None, "--lease", help="zenoh transport lease, seconds (a failed "
+                                          "host is seen gone after it; default 10, with --fleet 2)"),
     map_file: Optional[Path] = typer.Option(None, "--map", help="localize every robot on this saved map "
                                             "(zenloc map save), frozen, instead of mapping"),
     user: Optional[str] = USER_OPT,
@@ -40,6 +57,9 @@ def serve(
                                          help="robots connect to this service directly: their user:password "
                                          "file; each account may only publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an operator account in --users "
+                                                 "(reads zenloc/status and every robot; repeatable; default "
+                                                 "'operator')"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="certificate (PEM) for tls/ listeners"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     max_rate: Optional[float] = typer.Option(None, "--max-rate", help=MAX_RATE_HELP),
@@ -65,11 +85,13 @@ def serve(
         z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
         if max_rate is not None:
             z["max_input_rate"] = max_rate
+        if lease is not None or (fleet and z.get("lease_ms") is None):
+            z["lease_ms"] = int(1000 * (lease if lease is not None else 2.0))
         if users is not None:
-            from client.access import AccessControl  # noqa: PLC0415
+            from client.access import DEFAULT_OPERATORS, AccessControl  # noqa: PLC0415
 
             z["users_file"] = str(users)
-            z["access"] = AccessControl.from_users(users, service_user).model_dump()
+            z["access"] = AccessControl.from_users(users, service_user, operator or DEFAULT_OPERATORS).model_dump()
         updates = {"zenoh": z}
         if max_queue is not None:
             updates["max_queue"] = max_queue
@@ -77,6 +99,15 @@ def serve(
             updates["status_every"] = status_every
         if data_dir is not None:
             updates["data_dir"] = str(data_dir)
+        if store is not None:
+            updates["store"] = store
+        if store_password_file is not None:  # the workers (child processes) read it too
+            _need_file(store_password_file, "store password file")
+            os.environ["ZENLOC_STORE_PASSWORD_FILE"] = str(store_password_file)
+        if fleet:
+            updates["fleet"] = True
+        if host_id is not None:
+            updates["host_id"] = host_id
         if map_file is not None:
             _need_file(map_file, "map file")
             updates["map"] = str(map_file)
@@ -95,7 +126,8 @@ def serve(
         try:
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
                                max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
-                               data_dir=cfg.data_dir, map_file=cfg.map,
+                               data_dir=cfg.data_dir, store=cfg.store, map_file=cfg.map,
+                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers, spares=spares,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
@@ -127,6 +159,9 @@ def router(
                                          "accounts; each account but the service's is a robot that may only "
                                          "publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an operator account in --users "
+                                                 "(reads zenloc/status and every robot; repeatable; default "
+                                                 "'operator')"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
@@ -143,7 +178,7 @@ def router(
 
         try:
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
-            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate)
+            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate, operator)
         except ValidationError as exc:
             raise BadInput(f"invalid option: {first_problem(exc)}") from None
         if print_config:
