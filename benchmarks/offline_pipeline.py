@@ -4,6 +4,7 @@
 Useful to tune matching; the end-to-end benchmark (zenoh path) is bench_carmen.py.
 """
 import argparse
+import json
 import resource
 import sys
 import time
@@ -12,10 +13,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from evaluation.offline import feed  # noqa: E402
-from formats.carmen import read_carmen
-from evaluation.relations import load_relations, relation_error  # noqa: E402
-from pipelines.mapping2d import LaserMapping  # noqa: E402
+from evaluation.drift import run_log  # noqa: E402
+from evaluation.relations import load_relations, relations_within  # noqa: E402
+from formats.carmen import read_carmen  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 
@@ -32,20 +32,10 @@ args = ap.parse_args()
 log = read_carmen(DATA / f"{args.log}.clf.bz2", max_seconds=args.seconds)
 # fr-clinic_robotlaser has no ground truth: its loops and their consistency are what it says
 rel = load_relations(DATA / f"{args.log}.relations") if (DATA / f"{args.log}.relations").exists() else None
-from pipelines.mapping2d import PipelineConfig  # noqa: E402
-import json as _json  # noqa: E402
-pipe = LaserMapping("bench", PipelineConfig(**_json.loads(args.config)))
-written = []
-t, cpu = time.perf_counter(), time.process_time()
-for r, _, _ in feed(pipe, log.records):
-    written.append(r.stamp_written)
-dt, cpu = time.perf_counter() - t, time.process_time() - cpu
-_, poses = pipe.trajectory()
-st = np.asarray(written)
-if args.seconds is not None and rel is not None:
-    keep = (rel[:, 0] <= st.max()) & (rel[:, 1] <= st.max()) & (rel[:, 0] >= st.min()) & (rel[:, 1] >= st.min())
-    rel = rel[keep]
-e = relation_error(st, poses, rel) if rel is not None else None
+run = run_log(log, rel, json.loads(args.config), name="bench")
+pipe, st, poses, e, dt, cpu = run.pipe, run.stamps_written, run.poses, run.error, run.wall_s, run.cpu_s
+if rel is not None:
+    rel = relations_within(rel, st)      # the relations run_log scored (e's rows)
 print(f"{args.log}: {len(st)} scans, {len(pipe.graph)} keyframes, loops {pipe.loops_accepted} accepted "
       f"{pipe.loops_rejected} rejected, fallbacks {pipe.frontend.fallbacks}")
 print(f"  wall {dt:.1f} s for {log.duration:.0f} s of data ({log.duration / dt:.1f}x real time), "

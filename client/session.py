@@ -129,7 +129,8 @@ def _existing(path: Path, what: str) -> str:
     return str(path.resolve())
 
 
-def _password(path: Path) -> str:
+def read_password_file(path: Path | str) -> str:
+    """The first line of a password file (a clear DataError when unreadable or empty)."""
     try:
         lines = Path(path).read_text().splitlines()
     except OSError as exc:
@@ -150,7 +151,7 @@ def config_entries(settings: ZenohSettings) -> dict[str, object]:
     }
     if settings.user is not None:
         out["transport/auth/usrpwd/user"] = settings.user
-        out["transport/auth/usrpwd/password"] = _password(settings.password_file)
+        out["transport/auth/usrpwd/password"] = read_password_file(settings.password_file)
     if settings.users_file is not None:
         read_users(settings.users_file)  # a malformed file is refused here, with its line
         out["transport/auth/usrpwd/dictionary_file"] = _existing(settings.users_file, "users file")

@@ -30,6 +30,7 @@ from typing import Optional
 
 import psycopg
 
+from client.session import read_password_file
 from pipelines.records import ScanBatch, StoredMap
 from proto.errors import DataError, ServiceUnavailable, ZenlocError
 from service.store import batch_rows, build_map, describe
@@ -124,15 +125,7 @@ PASSWORD_FILE_ENV = "ZENLOC_STORE_PASSWORD_FILE"
 
 def _password() -> dict:
     path = os.environ.get(PASSWORD_FILE_ENV)
-    if not path:
-        return {}
-    try:
-        lines = open(path).read().splitlines()
-    except OSError as exc:
-        raise DataError(f"cannot read the store's password file {path}: {exc}") from None
-    if not lines or not lines[0]:
-        raise DataError(f"the store's password file {path} is empty")
-    return {"password": lines[0]}
+    return {"password": read_password_file(path)} if path else {}
 
 
 def _connect(url: str, **kw) -> psycopg.Connection:
