@@ -8,7 +8,9 @@ robot ``r`` can only
 * publish its inputs:          ``zenloc/r/odom``, ``zenloc/r/scan/<sensor>``
 * subscribe to and query its own outputs: ``zenloc/r/**`` and ``zenloc/status``
 
-while the service account may do anything under ``zenloc/**``. Anything else is denied,
+while the service account may do anything under ``zenloc/**``, and an operator account (a
+viewer: ``zenloc view``) may subscribe to and query everything under ``zenloc/**`` but
+publish nothing, so it can watch every robot and never feed one. Anything else is denied,
 and zenoh drops a denied message at the router, before it reaches the service: a robot
 cannot write into another robot's keys, spoof the service's outputs, or read another
 robot's poses. The robot names are the account names, so they obey proto.names (no
@@ -19,7 +21,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from typing import Sequence
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto import keys
 from proto.errors import InvalidName
@@ -42,28 +46,45 @@ class AccessControl(BaseModel):
     service_user: str = Field("zenloc", description="the account the zenloc service logs in with")
     robots: list[str] = Field(default_factory=list, description="robot accounts; each may only publish "
                                                                 "under zenloc/<its name>/")
+    operators: list[str] = Field(default_factory=list, description="read-only accounts (zenloc view): may "
+                                 "subscribe to and query every zenloc key, never publish")
 
     @field_validator("service_user")
     @classmethod
     def _service_name(cls, v: str) -> str:
         return _name(v, "service user")
 
-    @field_validator("robots")
+    @field_validator("robots", "operators")
     @classmethod
     def _robot_names(cls, v: list[str]) -> list[str]:
         for name in v:
-            _name(name, "robot")
+            _name(name, "account")
         if len(set(v)) != len(v):
-            raise ValueError("robot names repeat")
+            raise ValueError("account names repeat")
         return v
 
+    @model_validator(mode="after")
+    def _roles(self) -> "AccessControl":
+        both = sorted(set(self.robots) & set(self.operators) | ({self.service_user} & set(self.operators)))
+        if both:
+            raise ValueError(f"accounts with two roles: {both}")
+        return self
+
     @classmethod
-    def from_users(cls, users_file: Path, service_user: str = "zenloc") -> "AccessControl":
-        """Every account in ``users_file`` but the service's is a robot of the same name."""
+    def from_users(cls, users_file: Path, service_user: str = "zenloc",
+                   operators: Sequence[str] = ()) -> "AccessControl":
+        """Every account in ``users_file`` but the service's and the operators' is a robot of the
+        same name."""
         users = read_users(users_file)
         if service_user not in users:
             raise BadInput(f"the service account {service_user!r} is not in {users_file}")
-        return cls(service_user=service_user, robots=sorted(u for u in users if u != service_user))
+        missing = [o for o in operators if o not in users]
+        if missing:
+            raise BadInput(f"operator account(s) {missing} not in {users_file}")
+        if service_user in operators:
+            raise BadInput(f"the service account {service_user!r} cannot also be an operator")
+        return cls(service_user=service_user, operators=sorted(set(operators)),
+                   robots=sorted(u for u in users if u != service_user and u not in operators))
 
 
 def _name(v: str, what: str) -> str:
@@ -127,6 +148,14 @@ def acl_rules(access: AccessControl) -> dict:
         subjects.append({"id": f"robot-{r}", "usernames": [r]})
         policies.append({"rules": [f"{r}-inputs", f"{r}-asks", f"{r}-answers", "robot-sees-declarations"],
                          "subjects": [f"robot-{r}"]})
+    if access.operators:
+        rules += [
+            _rule("operator.asks", ["declare_subscriber", "query"], ["ingress"], [f"{p}/**"]),
+            _rule("operator.answers", ["put", "reply"], ["egress"], [f"{p}/**"]),
+        ]
+        subjects.append({"id": "operator.accounts", "usernames": list(access.operators)})
+        policies.append({"rules": ["operator.asks", "operator.answers", "robot-sees-declarations"],
+                         "subjects": ["operator.accounts"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

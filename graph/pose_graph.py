@@ -224,6 +224,17 @@ class PoseGraph2D:
             self._refresh()
         return self._poses
 
+    def loop_segments(self) -> np.ndarray:
+        """(K, 4) [x_from, y_from, x_to, y_to] of every loop factor in the graph (not taken out
+        again) at the current estimate: what a viewer draws as loop-closure links."""
+        chosen = [f for f in self.factors if f.kind == "loop" and id(f) not in self._removed]
+        if not chosen:
+            return np.zeros((0, 4))
+        poses = self.poses(fresh=True)
+        rows = [(self._row.get(f.from_key), self._row.get(f.to_key)) for f in chosen]
+        rows = np.array([r for r in rows if r[0] is not None and r[1] is not None], dtype=np.int64).reshape(-1, 2)
+        return np.hstack([poses[rows[:, 0], :2], poses[rows[:, 1], :2]])
+
     def settle(self, max_updates: int = 5, tol: float = 1e-6) -> int:
         """Iterate iSAM2 (updates without new factors) until the estimate moves less than
         ``tol`` (m or rad); returns the updates run."""

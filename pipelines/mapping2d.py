@@ -253,6 +253,10 @@ class LaserMapping(OdometryFusion):
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         return self.graph.trajectory()
 
+    def loop_segments(self) -> np.ndarray:
+        """The accepted loop closures in the graph as (K, 4) map-frame segments."""
+        return self.graph.loop_segments()
+
     def occupancy(self) -> OccupancyGrid:
         """The occupancy grid of its keyframe scans at the graph's poses."""
         if not len(self.graph):

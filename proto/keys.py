@@ -17,6 +17,9 @@
     zenloc/<robot>/relocalize      query RelocalizeResult2D: search the saved map for the
                                          robot's latest scan; ``?x=&y=&theta=&sigma_xy=&sigma_theta=``
                                          restricts it to a region (an initial pose)
+    zenloc/<robot>/revision        pub   MapRevision     service -> *, when the robot's map changed
+                                                         (a keyframe, a loop closure): query its map then
+    zenloc/<robot>/loops           query LoopClosures2D: the accepted loop closures as segments
     zenloc/status                  query ServiceStatus
 
 ``<robot>`` and ``<sensor>`` are names (see proto.names): they can never
@@ -61,14 +64,18 @@ __all__ = [
     "MAP_QUERY_ALL",
     "RELOCALIZE_QUERY_ALL",
     "parse",
+    "revision",
+    "loops",
+    "REVISION_ALL",
+    "LOOPS_QUERY_ALL",
 ]
 
 PREFIX = "zenloc"
 
 Kind = Literal["odom", "scan", "pose", "tf", "trajectory", "errors", "ack", "status", "map", "relocalize",
-               "explore", "plan"]
+               "explore", "plan", "revision", "loops"]
 KINDS: tuple[str, ...] = ("odom", "scan", "pose", "tf", "trajectory", "errors", "ack", "status", "map",
-                          "relocalize", "explore", "plan")
+                          "relocalize", "explore", "plan", "revision", "loops")
 # kinds that are a single chunk after the robot (scan takes a sensor chunk)
 _ROBOT_LEAF_KINDS = frozenset(KINDS) - {"scan"}
 
@@ -86,6 +93,8 @@ MAP_QUERY_ALL = f"{PREFIX}/*/map"
 RELOCALIZE_QUERY_ALL = f"{PREFIX}/*/relocalize"
 EXPLORE_QUERY_ALL = f"{PREFIX}/*/explore"
 PLAN_QUERY_ALL = f"{PREFIX}/*/plan"
+REVISION_ALL = f"{PREFIX}/*/revision"
+LOOPS_QUERY_ALL = f"{PREFIX}/*/loops"
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +158,14 @@ def explore(robot: str) -> str:
 
 def plan(robot: str) -> str:
     return _robot_key(robot, "plan")
+
+
+def revision(robot: str) -> str:
+    return _robot_key(robot, "revision")
+
+
+def loops(robot: str) -> str:
+    return _robot_key(robot, "loops")
 
 
 def parse(key: str) -> ParsedKey:

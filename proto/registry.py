@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Optional
 
-from proto.models import (ErrorReply, ExploreTarget, LaserScan2D, LineLaserScanner, MapQuery, Odometry2D, Path2D,
+from proto.models import (ErrorReply, ExploreTarget, LaserScan2D, LineLaserScanner, LoopClosures2D, MapQuery,
+                          MapRevision, Odometry2D, Path2D,
                           PlanQuery, Pose2D, Pose3D, PoseEstimate2D, PoseQuery, RelocalizeQuery, RelocalizeResult2D,
                           RobotStatus, ScanAck, ServiceStatus, SpinningSweep, Trajectory2D, Transform2D,
                           TraversabilityMap, TurntableFrame)
@@ -54,6 +55,8 @@ MESSAGES: tuple[Message, ...] = (
     Message(20, ExploreTarget),
     Message(21, MapQuery),
     Message(22, Transform2D),
+    Message(23, MapRevision),
+    Message(24, LoopClosures2D),
 )
 
 TYPE_IDS: dict[type, int] = {m.model: m.type_id for m in MESSAGES}

@@ -3,7 +3,7 @@ exploration and plans, and the service's own status.
 
     snapshot queries (pose, tf, status): answered on zenoh's thread from the robot's snapshot,
         never waiting for its worker, so they stay fast whatever the pipelines do
-    worker queries (trajectory, map, relocalize, explore, plan): handed to the robot's worker
+    worker queries (trajectory, map, loops, relocalize, explore, plan): handed to the robot's worker
         (it owns the pipeline), answered between two of its messages
 
 A concrete key answers one robot (or says why not); a wildcard (``zenloc/*/pose``) answers
@@ -66,6 +66,7 @@ class QueryHandlers:
             (keys.RELOCALIZE_QUERY_ALL, self._on_relocalize_query),
             (keys.EXPLORE_QUERY_ALL, self._on_explore_query),
             (keys.PLAN_QUERY_ALL, self._on_plan_query),
+            (keys.LOOPS_QUERY_ALL, self._on_loops_query),
             (keys.status(), self._on_status_query),
         )]
 
@@ -124,6 +125,12 @@ class QueryHandlers:
         targets = self._worker_targets(query, keys.trajectory)
         if targets is not None:
             self._answer_on_workers(query, targets, lambda robot: wire.encode(robot.trajectory()))
+
+    def _on_loops_query(self, query: zenoh.Query) -> None:
+        """zenloc/<robot>/loops: the accepted loop closures as segments (LoopClosures2D)."""
+        targets = self._worker_targets(query, keys.loops)
+        if targets is not None:
+            self._answer_on_workers(query, targets, Robot.loops_reply)
 
     def _on_map_query(self, query: zenoh.Query) -> None:
         """zenloc/<robot>/map[?format=file|grid|png]: a 2D robot's map file (SQLite bytes), a

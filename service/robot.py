@@ -5,6 +5,7 @@ it publishes and the snapshots its queries are answered from.
     worker thread ─► _input(): decode, validate, order checks (_admit) ─► backend.add_odometry / add
         ├─► zenloc/<robot>/pose    PoseEstimate2D per odometry message (and after each scan's correction)
         ├─► zenloc/<robot>/tf      Transform2D map -> odom when a correction moved it
+        ├─► zenloc/<robot>/revision MapRevision when a scan changed its map (keyframe, loop; 3D: any)
         ├─► zenloc/<robot>/ack     ScanAck per scan (ZenlocService._ack)
         └─► zenloc/<robot>/errors  ErrorReply per refused input (ZenlocService._refuse)
     snapshots: the latest pose and tf (encoded, ready to reply), the fused pose history (for
@@ -28,9 +29,9 @@ from pipelines.history import PoseHistory
 from proto import keys, wire
 from proto.errors import (Backpressure, BadInput, NotReady, ProtoError, ServiceUnavailable, StampJump, TimeBackwards,
                           ZenlocError)
-from proto.models import (LaserScan2D, Odometry2D, PoseEstimate2D, RobotStatus, SpinningSweep, Trajectory2D,
-                          Transform2D, TurntableFrame)
-from proto.registry import ODOMETRY_TYPES, SCAN_TYPES, plural
+from proto.models import (LaserScan2D, LoopClosures2D, MapRevision, Odometry2D, PoseEstimate2D, RobotStatus,
+                          SpinningSweep, Trajectory2D, Transform2D, TurntableFrame)
+from proto.registry import ODOMETRY_TYPES, SCAN_TYPES, plural, sensor_kind
 from proto.se2 import map_to_odom
 from service.workers import WorkerFailed
 
@@ -79,6 +80,9 @@ class Robot:
         self.ack_pub = session.declare_publisher(keys.ack(name), congestion_control=zenoh.CongestionControl.BLOCK)
         self.err_pub = session.declare_publisher(keys.errors(name))
         self.tf_pub = session.declare_publisher(keys.tf(name))
+        self.rev_pub = session.declare_publisher(keys.revision(name))
+        self.revision = 0  # of its map: MapRevision, published when a scan changed it
+        self._map_mark: Optional[tuple] = None
 
         self.cond = threading.Condition()  # guards everything below up to the snapshot
         self.queue: deque = deque()
@@ -348,6 +352,30 @@ class Robot:
             self.last_scan_stamp = msg.stamp
             self.pipeline = counters
         self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out.processing_ms)
+        self._publish_revision(msg, counters)
+
+    def _publish_revision(self, msg, counters) -> None:
+        """MapRevision when this scan changed the robot's map: a new keyframe or loop closure (a
+        2D robot's other scans leave its map as it was), any scan of a 3D robot."""
+        kind = sensor_kind(type(msg))
+        mark = (counters.keyframes, counters.loops_accepted, counters.loops_rejected) if kind == "laser2d" \
+            else counters.scans_processed
+        if mark == self._map_mark:
+            return
+        self._map_mark = mark
+        self.revision += 1
+        try:
+            self.rev_pub.put(wire.encode(MapRevision(robot=self.name, stamp=msg.stamp, revision=self.revision,
+                                                     kind=kind, keyframes=counters.keyframes,
+                                                     loop_closures_accepted=counters.loops_accepted)))
+        except Exception:
+            log.debug("robot %s: could not publish its map revision", self.name, exc_info=True)
+
+    def loops_reply(self) -> bytes:
+        """zenloc/<robot>/loops (on the worker): the accepted loop closures at the graph's poses."""
+        stamp, segments = self.backend.loops()
+        return wire.encode(LoopClosures2D(robot=self.name, stamp=max(0.0, stamp), revision=self.revision,
+                                          segments=segments))
 
     def resume(self) -> None:
         """On the worker, first thing: take over the counters of a pipeline restored from its store."""
@@ -373,7 +401,7 @@ class Robot:
         self.backend.close(timeout)
 
     def undeclare(self) -> None:
-        for pub in (self.pose_pub, self.tf_pub, self.ack_pub, self.err_pub):
+        for pub in (self.pose_pub, self.tf_pub, self.ack_pub, self.err_pub, self.rev_pub):
             try:
                 pub.undeclare()
             except Exception:  # session already closed

@@ -14,7 +14,9 @@ from __future__ import annotations
 import logging
 import threading
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
+
+from proto.errors import BadInput
 
 from client.access import AccessControl
 from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
@@ -26,10 +28,14 @@ log = logging.getLogger("zenloc.router")
 
 def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Path] = None,
                     service_user: str = "zenloc", tls: Optional[TlsSettings] = None,
-                    config_file: Optional[Path] = None, max_input_rate: Optional[float] = None) -> ZenohSettings:
+                    config_file: Optional[Path] = None, max_input_rate: Optional[float] = None,
+                    operators: Sequence[str] = ()) -> ZenohSettings:
     """Router settings; with ``users_file`` every session must log in and robots are confined;
-    ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
-    access = AccessControl.from_users(users_file, service_user) if users_file is not None else None
+    ``max_input_rate`` (Hz) caps what each session may send per input key pattern; ``operators``:
+    read-only accounts (zenloc view)."""
+    if operators and users_file is None:
+        raise BadInput("--operator needs --users (an operator is an account)")
+    access = AccessControl.from_users(users_file, service_user, operators) if users_file is not None else None
     return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
                          tls=tls, access=access, config_file=config_file, max_input_rate=max_input_rate)
 
@@ -44,8 +50,8 @@ def run_router(settings: ZenohSettings, stop: threading.Event,
                         ", ".join(settings.listen))
         else:
             log.info("router on %s: service account %r, %d robot accounts (%s), each confined to "
-                     "zenloc/<robot>/", ", ".join(settings.listen), access.service_user, len(access.robots),
-                     ", ".join(access.robots) or "none")
+                     "zenloc/<robot>/; read-only operators: %s", ", ".join(settings.listen), access.service_user,
+                     len(access.robots), ", ".join(access.robots) or "none", ", ".join(access.operators) or "none")
         if ready is not None:
             ready.set()
         stop.wait()

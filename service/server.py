@@ -132,7 +132,8 @@ def _robot_chunk(key: str) -> Optional[str]:
 
 #: what the input subscriber listens to; _input_kind sorts it out
 INPUT_ALL = keys.INPUT_ALL
-_OUTPUT_KINDS = frozenset(("pose", "tf", "ack", "errors", "status", "trajectory", "map", "relocalize"))
+_OUTPUT_KINDS = frozenset(("pose", "tf", "ack", "errors", "status", "trajectory", "map", "relocalize", "revision",
+                           "loops"))
 
 
 def _input_kind(key: str) -> Optional[str]:

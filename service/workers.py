@@ -160,6 +160,14 @@ class RobotHost:
         stamps, poses = self.pipeline.trajectory()
         return np.asarray(stamps, float), np.asarray(poses, float).reshape(-1, 3)
 
+    def loops(self) -> tuple[float, np.ndarray]:
+        """(stamp of the newest scan, (K, 4) loop-closure segments); none for a pipeline without loops."""
+        pipe = self.pipeline
+        if pipe is None or not hasattr(pipe, "loop_segments"):
+            return 0.0, np.zeros((0, 4))
+        stamp = pipe.counters().last_scan_stamp or 0.0
+        return float(stamp), np.asarray(pipe.loop_segments(), float).reshape(-1, 4)
+
     def _needs(self, capability: Capability, what: str, hint: str = "") -> Pipeline:
         pipe = self.pipeline
         if pipe is None:
@@ -247,7 +255,7 @@ class RobotHost:
 
 
 #: the operations a backend offers (RobotHost's methods, called by name in the child)
-OPS = ("add_odometry", "add", "counters", "trajectory", "map_reply", "explore", "plan", "relocalize")
+OPS = ("add_odometry", "add", "counters", "trajectory", "map_reply", "explore", "plan", "relocalize", "loops")
 
 
 def worker_main(conn, name: str, factory: Factory) -> None:

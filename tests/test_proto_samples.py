@@ -7,6 +7,8 @@ import numpy as np
 from proto import (
     ErrorReply,
     ExploreTarget,
+    LoopClosures2D,
+    MapRevision,
     LaserScan2D,
     LineLaserScanner,
     MapQuery,
@@ -144,6 +146,9 @@ def samples() -> dict[str, object]:
         "explore_done": ExploreTarget(robot="r1", stamp=3.0, done=True),
         "map_query": MapQuery(format="png"),
         "map_to_odom": Transform2D(stamp=976052883.1, x=0.2, y=-0.1, theta=0.01),
+        "map_revision": MapRevision(robot="r1", stamp=976052883.1, revision=7, keyframes=40, loop_closures_accepted=3),
+        "loops": LoopClosures2D(robot="r1", stamp=976052883.1, revision=7, segments=np.arange(12.0).reshape(3, 4)),
+        "loops_none": LoopClosures2D(robot="r1", stamp=0.0),
     }
 
 

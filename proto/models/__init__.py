@@ -32,7 +32,8 @@ from proto.models.common import (  # noqa: F401
     Pose3D,
 )
 from proto.models.estimates import PoseEstimate2D, Trajectory2D, Transform2D  # noqa: F401
-from proto.models.maps import GRID_CODES, ExploreTarget, Path2D, TraversabilityMap  # noqa: F401
+from proto.models.maps import (GRID_CODES, ExploreTarget, LoopClosures2D, MapRevision, Path2D,  # noqa: F401
+                               TraversabilityMap)
 from proto.models.queries import (  # noqa: F401
     MapQuery,
     PlanQuery,
@@ -47,4 +48,4 @@ from proto.models.queries import (  # noqa: F401
 from proto.models.sensors import LaserScan2D, LineLaserScanner, Odometry2D, SpinningSweep, TurntableFrame  # noqa: F401
 from proto.models.status import ErrorReply, RobotStatus, ScanAck, ServiceStatus  # noqa: F401
 
-__all__ = ['MAX_BEAMS', 'MAX_TRAJECTORY', 'MAX_STAMP', 'KNOWN_ERROR_CODES', 'MAX_SWEEP_LINES', 'MAX_SWEEP_POINTS', 'MAX_SWEEP_SECONDS', 'Pose2D', 'Pose3D', 'LaserScan2D', 'SpinningSweep', 'Odometry2D', 'PoseEstimate2D', 'Transform2D', 'Trajectory2D', 'ScanAck', 'ErrorReply', 'RobotStatus', 'ServiceStatus', 'PoseQuery', 'parse_pose_query', 'RelocalizeQuery', 'RelocalizeResult2D', 'parse_relocalize_query', 'LineLaserScanner', 'TurntableFrame', 'TraversabilityMap', 'GRID_CODES', 'PlanQuery', 'Path2D', 'ExploreTarget', 'MapQuery', 'parse_plan_query', 'parse_map_query']
+__all__ = ['MAX_BEAMS', 'MAX_TRAJECTORY', 'MAX_STAMP', 'KNOWN_ERROR_CODES', 'MAX_SWEEP_LINES', 'MAX_SWEEP_POINTS', 'MAX_SWEEP_SECONDS', 'Pose2D', 'Pose3D', 'LaserScan2D', 'SpinningSweep', 'Odometry2D', 'PoseEstimate2D', 'Transform2D', 'Trajectory2D', 'ScanAck', 'ErrorReply', 'RobotStatus', 'ServiceStatus', 'PoseQuery', 'parse_pose_query', 'RelocalizeQuery', 'RelocalizeResult2D', 'parse_relocalize_query', 'LineLaserScanner', 'TurntableFrame', 'TraversabilityMap', 'GRID_CODES', 'PlanQuery', 'Path2D', 'ExploreTarget', 'MapQuery', 'parse_plan_query', 'parse_map_query', 'MapRevision', 'LoopClosures2D']

@@ -19,7 +19,7 @@ from pydantic import (
 
 from proto.names import validate_name
 
-__all__ = ['Cells', 'CodeName', 'Count', 'Covariance', 'FOV_SLACK', 'Finite', 'FrameName', 'Image', 'LineAngles', 'LineStamps', 'MAX_ANGLE_INCREMENT', 'MAX_BEAMS', 'MAX_GRID_SIDE', 'MAX_IMAGE_SIDE', 'MAX_INT', 'MAX_PATH', 'MAX_RANGE', 'MAX_STAMP', 'MAX_STRIPE_ROWS', 'MAX_SWEEP_LINES', 'MAX_SWEEP_POINTS', 'MAX_SWEEP_SECONDS', 'MAX_TRAJECTORY', 'Points2', 'Pose2D', 'Pose3D', 'Poses', 'Ranges', 'RobotName', 'Stamps', 'StripeColumns', 'StripePeaks', 'StripeRows', 'SweepRanges', 'TWO_PI', 'WIRE_CONTEXT', '_Model', '_NUMS', '_PoseLike', '_STAMP', '_array_type', '_bytes_array', '_codes', '_coerce', '_covariance', '_float_vector', '_frozen_value', '_image', '_is_immutable', '_line_angles', '_line_stamps', '_line_vector', '_named', '_points2', '_poses', '_ranges', '_require_finite', '_rotation', '_stamps', '_sweep_ranges', '_values_equal']
+__all__ = ['Cells', 'CodeName', 'Count', 'Covariance', 'FOV_SLACK', 'Finite', 'FrameName', 'Image', 'LineAngles', 'LineStamps', 'MAX_ANGLE_INCREMENT', 'MAX_BEAMS', 'MAX_GRID_SIDE', 'MAX_IMAGE_SIDE', 'MAX_INT', 'MAX_PATH', 'MAX_RANGE', 'MAX_STAMP', 'MAX_STRIPE_ROWS', 'MAX_SWEEP_LINES', 'MAX_SWEEP_POINTS', 'MAX_SWEEP_SECONDS', 'MAX_TRAJECTORY', 'Points2', 'Pose2D', 'Pose3D', 'Poses', 'Ranges', 'RobotName', 'Segments2', 'Stamps', 'StripeColumns', 'StripePeaks', 'StripeRows', 'SweepRanges', 'TWO_PI', 'WIRE_CONTEXT', '_Model', '_NUMS', '_PoseLike', '_STAMP', '_array_type', '_bytes_array', '_codes', '_coerce', '_covariance', '_float_vector', '_frozen_value', '_image', '_is_immutable', '_line_angles', '_line_stamps', '_line_vector', '_named', '_points2', '_poses', '_ranges', '_require_finite', '_rotation', '_stamps', '_sweep_ranges', '_values_equal']
 
 
 MAX_BEAMS = 8192
@@ -377,6 +377,19 @@ def _points2(v: Any, info: ValidationInfo) -> np.ndarray:
 Image = _array_type(_image, _NUMS)
 Cells = _array_type(_codes, {"type": "array", "items": _NUMS})
 Points2 = _array_type(_points2, {"type": "array", "items": _NUMS})
+
+
+def _segments2(v: Any, info: ValidationInfo) -> np.ndarray:
+    a = _coerce(v, np.dtype(np.float64), "segments", info)
+    if a.size == 0:
+        a = a.reshape(0, 4)
+    if a.ndim != 2 or a.shape[1] != 4 or a.shape[0] > MAX_TRAJECTORY:
+        raise ValueError(f"segments must have shape (K, 4) [x0, y0, x1, y1], K <= {MAX_TRAJECTORY}, got {a.shape}")
+    _require_finite(a, "segments")
+    return a
+
+
+Segments2 = _array_type(_segments2, {"type": "array", "items": _NUMS})
 StripeRows = _array_type(_float_vector("stripe_rows", MAX_STRIPE_ROWS, 0.0), _NUMS)
 StripeColumns = _array_type(_float_vector("stripe_columns", MAX_STRIPE_ROWS), _NUMS)
 StripePeaks = _array_type(_float_vector("stripe_peaks", MAX_STRIPE_ROWS, 0.0), _NUMS)

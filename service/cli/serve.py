@@ -40,6 +40,8 @@ def serve(
                                          help="robots connect to this service directly: their user:password "
                                          "file; each account may only publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an account in --users that may watch "
+                                                 "every robot (zenloc view) and publish nothing (repeatable)"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="certificate (PEM) for tls/ listeners"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     max_rate: Optional[float] = typer.Option(None, "--max-rate", help=MAX_RATE_HELP),
@@ -65,11 +67,13 @@ def serve(
         z.update(_security(user, password_file, tls_ca, tls_cert, tls_key, z.get("tls")))
         if max_rate is not None:
             z["max_input_rate"] = max_rate
+        if operator and users is None:
+            raise BadInput("--operator needs --users (an operator is an account)")
         if users is not None:
             from client.access import AccessControl  # noqa: PLC0415
 
             z["users_file"] = str(users)
-            z["access"] = AccessControl.from_users(users, service_user).model_dump()
+            z["access"] = AccessControl.from_users(users, service_user, operator or ()).model_dump()
         updates = {"zenoh": z}
         if max_queue is not None:
             updates["max_queue"] = max_queue
@@ -127,6 +131,8 @@ def router(
                                          "accounts; each account but the service's is a robot that may only "
                                          "publish under zenloc/<account>/"),
     service_user: str = typer.Option("zenloc", "--service-user", help="the service's account in --users"),
+    operator: Optional[list[str]] = typer.Option(None, "--operator", help="an account in --users that may watch "
+                                                 "every robot (zenloc view) and publish nothing (repeatable)"),
     tls_cert: Optional[Path] = typer.Option(None, "--tls-cert", help="router certificate (PEM), see zenloc certs"),
     tls_key: Optional[Path] = typer.Option(None, "--tls-key", help="its private key"),
     zenoh_config: Optional[Path] = typer.Option(None, "--zenoh-config", help="native zenoh JSON5 applied first"),
@@ -143,7 +149,7 @@ def router(
 
         try:
             tls = TlsSettings(certificate=tls_cert, private_key=tls_key) if tls_cert or tls_key else None
-            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate)
+            settings = router_settings(listen, users, service_user, tls, zenoh_config, max_rate, operator or ())
         except ValidationError as exc:
             raise BadInput(f"invalid option: {first_problem(exc)}") from None
         if print_config:
