@@ -14,6 +14,8 @@
     zenloc register SOURCE TARGET [--zlock] [--max-distance M] [--json FILE]  service/cli/tools.py
     zenloc graph optimize IN.g2o OUT.g2o [--robust]
     zenloc plot TRAJ [--reference REF.tum] [--map MAP.png|FILE.zlmap] [--out plot.png]
+    zenloc view    [--connect EP] [--port 8080] [--foxglove-port 8765]       service/cli/view.py
+    zenloc record  OUT.mcap [--connect EP] [--seconds N]
 
 Every command that connects takes --user/--password-file/--tls-ca (or ZENLOC_USER,
 ZENLOC_PASSWORD_FILE, ZENLOC_TLS_CA). Exit codes: service/cli/common.py (exit_code).
@@ -25,6 +27,7 @@ from service.cli import serve  # noqa: F401,I001
 from service.cli import runs  # noqa: F401
 from service.cli import maps  # noqa: F401
 from service.cli import tools  # noqa: F401
+from service.cli import view  # noqa: F401
 from service.cli.common import app, exit_code
 from evaluation.relations import CARTOGRAPHER_PUBLISHED, relations_within
 

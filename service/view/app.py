@@ -1,0 +1,193 @@
+"""The view and the recorder, wired: a ZenohSource fills a ViewState; the web page, the Foxglove
+WebSocket server and the MCAP recorder each read it at their frame rate.
+
+    with ViewProcess(ViewConfig(...)) as view:      # zenloc view
+        print(view.url, view.foxglove_port); view.wait(stop_event)
+    with Recorder(RecordConfig(...), "out.mcap") as rec:   # zenloc record
+        rec.wait(stop_event)
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+from proto.errors import DataError
+from service.view.config import RecordConfig, ViewConfig
+from service.view.source import ZenohSource
+from service.view.state import Cursor, ViewState
+
+__all__ = ["FrameLoop", "ViewProcess", "Recorder"]
+
+log = logging.getLogger("zenloc.view")
+
+
+class FrameLoop:
+    """Every 1/rate s, what changed in ``state`` since the last frame goes to ``publish``."""
+
+    def __init__(self, state: ViewState, publish, rate: float, name: str):
+        self.state, self.publish, self.period = state, publish, 1.0 / rate
+        self.cursor = Cursor()
+        self.frames = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> "FrameLoop":
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.flush()
+            except Exception:
+                log.exception("view: a frame failed")
+            next_at += self.period
+            delay = next_at - time.monotonic()
+            if delay < -self.period:
+                next_at, delay = time.monotonic(), 0.0
+            self._stop.wait(max(0.0, delay))
+
+    def flush(self) -> None:
+        ch = self.state.changes(self.cursor)
+        if ch:
+            self.publish(ch)
+            self.frames += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.thread.is_alive():
+            self.thread.join(5)
+
+
+def _state(config) -> ViewState:
+    s = config.source
+    return ViewState(trail=s.trail, trail_step=s.trail_step, max_robots=s.max_robots)
+
+
+class ViewProcess:
+    """``zenloc view``: the page on ``url``, Foxglove on ``foxglove_port`` (None: off)."""
+
+    def __init__(self, config: ViewConfig, session=None):
+        self.config = config
+        self.state = _state(config)
+        self.source = ZenohSource(config.source, self.state, session=session)
+        self.web = None
+        self.foxglove_server = None
+        self.channels = None
+        self.loop: Optional[FrameLoop] = None
+
+    @property
+    def url(self) -> str:
+        return self.web.url
+
+    @property
+    def foxglove_port(self) -> Optional[int]:
+        return None if self.foxglove_server is None else self.foxglove_server.port
+
+    def __enter__(self) -> "ViewProcess":
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self) -> None:
+        from service.view.web import WebServer  # noqa: PLC0415
+
+        self.source.start()   # first: a wrong login fails here, before anything listens
+        c = self.config
+        self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients).start()
+        if c.foxglove_port is not None:
+            import foxglove  # noqa: PLC0415
+
+            from service.view.foxglove_bridge import FoxgloveChannels  # noqa: PLC0415
+
+            ctx = foxglove.Context()
+            self.foxglove_server = foxglove.start_server(name="zenloc", host=c.host, port=c.foxglove_port,
+                                                         context=ctx)
+            self.channels = FoxgloveChannels(ctx, self.state, skip_unwatched=True)
+            self.loop = FrameLoop(self.state, self.channels.publish, c.rate, "zenloc-view-foxglove").start()
+        log.info("zenloc view on %s%s", self.web.url,
+                 f", Foxglove on ws://{c.host}:{self.foxglove_port}" if self.foxglove_server else "")
+
+    def wait(self, stop: threading.Event) -> None:
+        stop.wait()
+
+    def close(self) -> None:
+        for step in (lambda: self.loop and self.loop.close(), lambda: self.web and self.web.close(),
+                     lambda: self.foxglove_server and self.foxglove_server.stop(),
+                     lambda: self.channels and self.channels.close(), self.source.close):
+            try:
+                step()
+            except Exception:
+                log.debug("view: close step failed", exc_info=True)
+
+
+class Recorder:
+    """``zenloc record OUT.mcap``: the Foxglove channels (the same as the view's) into an MCAP
+    file; ``counts`` the messages written per topic."""
+
+    def __init__(self, config: RecordConfig, path: str | Path, session=None):
+        self.config = config
+        self.path = Path(path)
+        self.state = _state(config)
+        self.source = ZenohSource(config.source, self.state, session=session)
+        self.writer = None
+        self.channels = None
+        self.loop: Optional[FrameLoop] = None
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return dict(self.channels.counts) if self.channels is not None else {}
+
+    def __enter__(self) -> "Recorder":
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def start(self) -> None:
+        import foxglove  # noqa: PLC0415
+
+        from service.view.foxglove_bridge import FoxgloveChannels  # noqa: PLC0415
+
+        self.source.start()
+        ctx = foxglove.Context()
+        try:
+            self.writer = foxglove.open_mcap(str(self.path), allow_overwrite=True, context=ctx)
+        except Exception as exc:
+            raise DataError(f"cannot write {self.path}: {exc}") from None
+        self.channels = FoxgloveChannels(ctx, self.state, skip_unwatched=False)
+        self.loop = FrameLoop(self.state, self.channels.publish, self.config.rate, "zenloc-record").start()
+        log.info("recording to %s", self.path)
+
+    def wait(self, stop: threading.Event) -> None:
+        stop.wait()
+
+    def close(self) -> None:
+        """Stop following, write the last frame, close the file."""
+        if self.loop is not None:
+            self.loop.close()
+        self.source.close()
+        if self.loop is not None:
+            try:
+                self.loop.flush()
+            except Exception:
+                log.exception("record: the last frame failed")
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
