@@ -20,6 +20,19 @@ else
   rm -f .setup-apt.log
   ok "installed (apt)"
 fi
+# zenloc view's browser tests: Debian's Chromium and its driver (Selenium is given
+# /usr/bin/chromedriver, so it never downloads one)
+step "chromium + chromium-driver"
+if [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ]; then
+  ok "present"
+else
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  { $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver \
+      || { $SUDO apt-get update -q && $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; }; } \
+    > .setup-apt.log 2>&1 || { echo "failed (see .setup-apt.log)"; exit 1; }
+  rm -f .setup-apt.log
+  ok "installed (apt)"
+fi
 step "virtual environment .venv"
 if [ -x .venv/bin/python ]; then ok "present"; else "$PY" -m venv .venv && ok "created ($("$PY" --version))"; fi
 step "pip"

@@ -107,8 +107,9 @@ class FoxgloveClient:
     def __init__(self, port: int):
         from websockets.sync.client import connect
 
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=FOXGLOVE_SUBPROTOCOLS, open_timeout=10,
-                          max_size=None)
+        self._connection = connect(f"ws://127.0.0.1:{port}", subprotocols=FOXGLOVE_SUBPROTOCOLS, open_timeout=10,
+                                   max_size=None)
+        self.ws = self._connection.__enter__()
         self.channels: dict[int, dict] = {}     # channel id -> advertisement
         self.classes: dict[int, type] = {}
         self.subscribed: dict[int, int] = {}    # subscription id -> channel id
@@ -153,4 +154,4 @@ class FoxgloveClient:
             self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
     def close(self) -> None:
-        self.ws.close()
+        self._connection.__exit__(None, None, None)
