@@ -156,7 +156,7 @@ def test_foxglove_websocket_channels_decode_with_their_schemas():
         client.pump(0.5)
         _drive(h, "r1", 4, 6)   # new keyframes: a new map revision, new poses
         h.idle(r1=20)
-        assert wait_for(lambda: (client.pump(0.3), want <= set(client.messages))[1], 15), sorted(client.messages)
+        assert wait_for(lambda: (client.pump(0.3), want <= set(client.messages))[1], 30), sorted(client.messages)
         latest = view.state.robots["r1"].pose
         pose = client.messages["/r1/pose"][-1]
         assert pose.frame_id == "r1/map"
@@ -169,7 +169,8 @@ def test_foxglove_websocket_channels_decode_with_their_schemas():
         held = view.state.robots["r1"].map
         assert grid.column_count == held.width and len(grid.data) == held.width * held.height
         assert abs(grid.cell_size.x - held.resolution) < 1e-12 and grid.fields[0].name == "occupancy"
-        assert len(client.messages["/r1/trajectory"][-1].poses) >= 5
+        traj = client.messages["/r1/trajectory"][-1].poses   # sampled at the frame rate: the bursts here give few
+        assert len(traj) >= 2 and traj[-1].position.x <= latest.x + 1e-9
         assert client.messages["/r1/loops"][-1].entities[0].id == "loop_closures"
 
 

@@ -114,6 +114,7 @@ class FoxgloveClient:
         self.classes: dict[int, type] = {}
         self.subscribed: dict[int, int] = {}    # subscription id -> channel id
         self.messages: dict[str, list] = {}     # topic -> decoded messages
+        self.received: dict[str, list] = {}     # topic -> time.time() each arrived
         self.server_info = None
 
     def _handle(self, frame) -> None:
@@ -133,6 +134,7 @@ class FoxgloveClient:
             channel = self.subscribed[sub]
             topic = self.channels[channel]["topic"]
             self.messages.setdefault(topic, []).append(self.classes[channel].FromString(bytes(frame[13:])))
+            self.received.setdefault(topic, []).append(time.time())
 
     def pump(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds

@@ -20,6 +20,8 @@ class SourceConfig(BaseModel):
                                                                  "queries: one wildcard query each")
     map_min_interval: float = Field(2.0, ge=0.0, le=3600, description="at least this many seconds between two "
                                     "map queries of one robot (a map is queried only after its revision changed)")
+    maps_per_s: float = Field(1.0, gt=0, le=100, description="map queries per second at most, all robots "
+                              "together (the robot whose map waited longest goes first)")
     query_timeout: float = Field(10.0, gt=0, le=600)
     trail: int = Field(2000, ge=0, le=200_000, description="trajectory points kept per robot (thinned to "
                                                            "trail_step)")

@@ -7,7 +7,7 @@
                                             its first scan)
     /<robot>/odometry      Odometry         the same pose with its covariance (6x6, x y z roll pitch
                                             yaw; the planar x, y, theta entries filled)
-    /<robot>/trajectory    PosesInFrame     its recent trajectory, once a second
+    /<robot>/trajectory    PosesInFrame     its recent trajectory (at most 500 poses), every 2 s
     /<robot>/map           Grid             occupancy (int8: -1 unknown, 0 free, 100 occupied), the
                                             traversability codes (uint8), or a 3D robot's top-down
                                             height (int16 cm), when its map changed
@@ -28,35 +28,51 @@ from typing import Optional
 
 import numpy as np
 
-from proto.se2 import compose, inverse
 from service.view.state import Changes, MapLayer, PoseSample, ViewState
 
 __all__ = ["FoxgloveChannels", "topics_of"]
 
 TF_TOPIC = "/tf"
-TRAJECTORY_EVERY = 1.0   # s between two trajectories of one robot
+TRAJECTORY_EVERY = 2.0   # s between two trajectories of one robot
+MAX_TRAJECTORY_POSES = 500
 
 
 def topics_of(robot: str) -> dict[str, str]:
     return {part: f"/{robot}/{part}" for part in ("pose", "odometry", "trajectory", "map", "loops", "cloud")}
 
 
-def _quat(theta: float):
-    from foxglove.messages import Quaternion  # noqa: PLC0415
+_FM = None
 
-    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+
+def _fm():
+    """foxglove.messages, imported once (lazily: the module is light to import without it)."""
+    global _FM
+    if _FM is None:
+        import foxglove.messages as fm  # noqa: PLC0415
+
+        _FM = fm
+    return _FM
+
+
+def _quat(theta: float):
+    return _fm().Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
 
 
 def _pose(x: float, y: float, theta: float, z: float = 0.0):
-    from foxglove.messages import Pose, Vector3  # noqa: PLC0415
-
-    return Pose(position=Vector3(x=float(x), y=float(y), z=float(z)), orientation=_quat(float(theta)))
+    fm = _fm()
+    return fm.Pose(position=fm.Vector3(x=float(x), y=float(y), z=float(z)), orientation=_quat(float(theta)))
 
 
 def _stamp(t: float):
-    from foxglove.messages import Timestamp  # noqa: PLC0415
+    return _fm().Timestamp.from_epoch_secs(max(0.0, float(t)))
 
-    return Timestamp.from_epoch_secs(max(0.0, float(t)))
+
+def _odom_to_base(map_odom: tuple, base: tuple) -> tuple[float, float, float]:
+    """T_odom_base = T_map_odom^-1 * T_map_base (planar, plain floats: this runs per robot per frame)."""
+    ox, oy, ot = map_odom
+    c, s = math.cos(ot), math.sin(ot)
+    dx, dy = base[0] - ox, base[1] - oy
+    return c * dx + s * dy, -s * dx + c * dy, math.remainder(base[2] - ot, math.tau)
 
 
 class FoxgloveChannels:
@@ -117,57 +133,55 @@ class FoxgloveChannels:
         for name, tf in changes.tfs:
             self._map_odom[name] = (tf.x, tf.y, tf.theta)
         transforms = []
+        tf_watched = self._watched(self.tf)
         for name, p in changes.poses:
             ch = self._channels(name)
-            transforms.extend(self._transforms(name, p))
+            if tf_watched:
+                transforms.extend(self._transforms(name, p))
             frame = f"{name}/{p.frame_id}"
             if self._watched(ch["pose"]):
-                from foxglove.messages import PoseInFrame  # noqa: PLC0415
-
-                self._log(ch["pose"], PoseInFrame(timestamp=_stamp(p.stamp), frame_id=frame,
+                self._log(ch["pose"], _fm().PoseInFrame(timestamp=_stamp(p.stamp), frame_id=frame,
                                                   pose=_pose(p.x, p.y, p.theta)))
             if self._watched(ch["odometry"]):
                 self._log(ch["odometry"], self._odometry(name, p))
             if now - self._trajectory_at.get(name, -math.inf) >= TRAJECTORY_EVERY and \
                     self._watched(ch["trajectory"]):
                 self._trajectory_at[name] = now
-                from foxglove.messages import PosesInFrame  # noqa: PLC0415
-
                 trail = self.state.trail_of(name)
-                self._log(ch["trajectory"], PosesInFrame(timestamp=_stamp(p.stamp), frame_id=frame,
-                                                         poses=[_pose(x, y, 0.0) for x, y in trail]))
+                if len(trail) > MAX_TRAJECTORY_POSES:  # evenly thinned, the newest kept
+                    step = math.ceil(len(trail) / MAX_TRAJECTORY_POSES)
+                    trail = trail[::-1][::step][::-1]
+                self._log(ch["trajectory"], _fm().PosesInFrame(timestamp=_stamp(p.stamp), frame_id=frame,
+                                                               poses=[_pose(x, y, 0.0) for x, y in trail]))
         if transforms and self._watched(self.tf):
-            from foxglove.messages import FrameTransforms  # noqa: PLC0415
-
-            self._log(self.tf, FrameTransforms(transforms=transforms))
+            self._log(self.tf, _fm().FrameTransforms(transforms=transforms))
         for layer in changes.maps:
             self._map(layer)
         for name, seg in changes.loops:
             self._loops(name, seg)
 
     def _transforms(self, name: str, p: PoseSample) -> list:
-        from foxglove.messages import FrameTransform, Vector3  # noqa: PLC0415
-
+        fm = _fm()
         m_o = self._map_odom.get(name, (0.0, 0.0, 0.0))
         base = (p.x, p.y, p.theta)
-        o_b = compose(inverse(m_o), base) if p.frame_id == "map" else base
+        o_b = _odom_to_base(m_o, base) if p.frame_id == "map" else base
         stamp = _stamp(p.stamp)
-        return [FrameTransform(timestamp=stamp, parent_frame_id=f"{name}/map", child_frame_id=f"{name}/odom",
-                               translation=Vector3(x=float(m_o[0]), y=float(m_o[1]), z=0.0), rotation=_quat(m_o[2])),
-                FrameTransform(timestamp=stamp, parent_frame_id=f"{name}/odom", child_frame_id=f"{name}/base_link",
-                               translation=Vector3(x=float(o_b[0]), y=float(o_b[1]), z=0.0),
-                               rotation=_quat(float(o_b[2])))]
+        return [fm.FrameTransform(timestamp=stamp, parent_frame_id=f"{name}/map", child_frame_id=f"{name}/odom",
+                                  translation=fm.Vector3(x=float(m_o[0]), y=float(m_o[1]), z=0.0),
+                                  rotation=_quat(float(m_o[2]))),
+                fm.FrameTransform(timestamp=stamp, parent_frame_id=f"{name}/odom", child_frame_id=f"{name}/base_link",
+                                  translation=fm.Vector3(x=float(o_b[0]), y=float(o_b[1]), z=0.0),
+                                  rotation=_quat(float(o_b[2])))]
 
     @staticmethod
     def _odometry(name: str, p: PoseSample):
-        from foxglove.messages import Odometry  # noqa: PLC0415
-
-        c = np.asarray(p.covariance, float).reshape(3, 3)
-        cov6 = np.zeros((6, 6))
-        idx = [0, 1, 5]  # x, y, yaw of (x, y, z, roll, pitch, yaw)
-        cov6[np.ix_(idx, idx)] = c
-        return Odometry(timestamp=_stamp(p.stamp), frame_id=f"{name}/{p.frame_id}", body_frame_id=f"{name}/base_link",
-                        pose=_pose(p.x, p.y, p.theta), pose_covariance=[float(v) for v in cov6.ravel()])
+        c = p.covariance  # 3x3 row-major [x, y, theta] -> 6x6 [x, y, z, roll, pitch, yaw]
+        cov6 = [0.0] * 36
+        for i, a in enumerate((0, 1, 5)):
+            for j, b in enumerate((0, 1, 5)):
+                cov6[6 * a + b] = float(c[3 * i + j])
+        return _fm().Odometry(timestamp=_stamp(p.stamp), frame_id=f"{name}/{p.frame_id}",
+                              body_frame_id=f"{name}/base_link", pose=_pose(p.x, p.y, p.theta), pose_covariance=cov6)
 
     def _map(self, m: MapLayer) -> None:
         from foxglove.messages import Grid, PackedElementField, PackedElementFieldNumericType, Vector2  # noqa: PLC0415

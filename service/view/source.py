@@ -1,14 +1,15 @@
 """The view's zenoh side: it follows the service like any client and never feeds it.
 
     subscribers (callbacks, on zenoh's threads; each only decodes and stores):
-        zenloc/*/pose       PoseEstimate2D  -> ViewState.set_pose (the newest per robot)
+        zenloc/*/pose       PoseEstimate2D  -> ViewState.offer_pose (the newest per robot, its bytes)
         zenloc/*/tf         Transform2D     -> ViewState.set_tf
         zenloc/*/revision   MapRevision     -> ViewState.announce (the map changed)
     one thread, one query at a time:
         every status_every s: zenloc/status (counters, loop closer) and zenloc/*/pose (its
             answer time per robot: the pose-query latency the status table shows)
         a robot whose map revision is newer than the map held, at most once per
-            map_min_interval s: zenloc/<robot>/map (png, grid or ply by its kind) and
+            map_min_interval s, and at most maps_per_s maps a second in all (the longest
+            waiting first): zenloc/<robot>/map (png, grid or ply by its kind) and
             zenloc/<robot>/loops
 
 Publishers of the service use DROP congestion control for poses, tfs and revisions, so a
@@ -28,7 +29,7 @@ import zenoh
 from client.session import make_config
 from proto import keys, wire
 from proto.errors import ProtoError, ServiceUnavailable, ZenlocError
-from proto.models import ErrorReply, LoopClosures2D, MapRevision, PoseEstimate2D, ServiceStatus, Transform2D
+from proto.models import ErrorReply, LoopClosures2D, MapRevision, ServiceStatus, Transform2D
 from proto.models import TraversabilityMap
 from service.view.config import SourceConfig
 from service.view.layers import cloud_layer, occupancy_layer, traversability_layer
@@ -38,6 +39,8 @@ __all__ = ["ZenohSource"]
 
 log = logging.getLogger("zenloc.view")
 
+#: a PoseEstimate2D is ~300 bytes; anything far bigger is not one
+MAX_POSE_BYTES = 16 << 10
 #: the map query a robot's sensor kind is asked with (what its pipeline can make)
 MAP_FORMAT = {"laser2d": "png", "turntable": "grid", "sweep": "ply"}
 
@@ -119,9 +122,15 @@ class ZenohSource:
         return None, None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
-        name, est = self._decode(sample, PoseEstimate2D)
-        if name is not None and est is not None:
-            self.state.set_pose(name, est, time.time())
+        """Only filed here (bytes): decoded once per frame by whoever reads it (ViewState)."""
+        try:
+            name = _robot_of(str(sample.key_expr))
+            if name is None or len(sample.payload) > MAX_POSE_BYTES:
+                self.state.note_bad()
+                return
+            self.state.offer_pose(name, sample.payload.to_bytes(), time.time())
+        except Exception:
+            log.exception("unexpected error filing a pose from %s", sample.key_expr)
 
     def _on_tf(self, sample: zenoh.Sample) -> None:
         name, tf = self._decode(sample, Transform2D)
@@ -136,16 +145,22 @@ class ZenohSource:
     # -- the query thread ----------------------------------------------------------------------
     def _run(self) -> None:
         next_status = 0.0
+        tokens, last = 1.0, time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
             try:
                 if now >= next_status:
                     next_status = now + self.config.status_every
                     self.poll_status()
+                # a token bucket: at most maps_per_s map queries a second, all robots together
+                rate = self.config.maps_per_s
+                tokens = min(max(1.0, rate), tokens + (now - last) * rate)
+                last = now
                 for name, revision, kind in self.state.wanted_maps(now, self._last_fetch,
                                                                    self.config.map_min_interval):
-                    if self._stop.is_set():
+                    if self._stop.is_set() or tokens < 1.0:
                         break
+                    tokens -= 1.0
                     self._last_fetch[name] = time.monotonic()
                     self.fetch_map(name, revision, kind)
             except Exception:  # a bug: keep following

@@ -3,7 +3,10 @@ recorder) has not seen yet.
 
 Updates come from zenoh's threads (source.py) and only overwrite: a robot's pose is its newest
 one, whatever came in between, so a consumer taking ``changes`` once per frame gets at most
-one pose per robot per frame, however fast the robots publish (coalescing). No zenoh here.
+one pose per robot per frame, however fast the robots publish (coalescing). A pose arrives as
+its bytes (``offer_pose``: a few microseconds on zenoh's thread) and is decoded only when a
+consumer takes it, once, whichever consumer comes first: a robot publishing at 50 Hz costs
+the view one decode per frame, not 50 a second. No zenoh here.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from typing import Optional
 
 import numpy as np
 
+from proto import wire
+from proto.errors import ProtoError, ZenlocError
 from proto.models import PoseEstimate2D, RobotStatus, Transform2D
 
 __all__ = ["PoseSample", "MapLayer", "RobotState", "Changes", "Cursor", "ViewState", "ellipse95"]
@@ -48,7 +53,7 @@ class PoseSample:
 
     @classmethod
     def of(cls, est: PoseEstimate2D, received: float) -> "PoseSample":
-        return cls(est.stamp, est.x, est.y, est.theta, tuple(float(v) for v in np.asarray(est.covariance).ravel()),
+        return cls(est.stamp, est.x, est.y, est.theta, tuple(np.asarray(est.covariance, float).ravel().tolist()),
                    est.frame_id, est.source, received)
 
 
@@ -92,6 +97,8 @@ class RobotState:
     loops_seq: int = 0
     status_seq: int = 0
     poses_seen: int = 0          # pose messages received (coalesced ones included)
+    raw: Optional[bytes] = None  # the newest pose's bytes, not decoded yet
+    raw_at: float = 0.0
 
 
 @dataclass
@@ -145,7 +152,32 @@ class ViewState:
         return self.seq
 
     # -- updates (source.py) ------------------------------------------------------------------
-    def set_pose(self, name: str, est: PoseEstimate2D, received: Optional[float] = None) -> None:
+    def offer_pose(self, name: str, data: bytes, received: float) -> None:
+        """A pose as it came (decoded later, once, by ``_settle``)."""
+        with self.lock:
+            r = self._robot(name)
+            if r is None:
+                return
+            r.raw, r.raw_at = data, received
+            r.poses_seen += 1
+            r.pose_seq = self._next()
+
+    def _settle(self) -> None:
+        """Decode the poses offered since the last look (outside the lock: zenoh's threads never
+        wait for a decode)."""
+        with self.lock:
+            pending = [(r.name, r.raw, r.raw_at) for r in self.robots.values() if r.raw is not None]
+            for r in self.robots.values():
+                r.raw = None
+        for name, data, at in pending:
+            try:
+                est = wire.decode(data, expected=PoseEstimate2D)
+            except (ProtoError, ZenlocError):
+                self.note_bad()
+                continue
+            self.set_pose(name, est, at, count=False)
+
+    def set_pose(self, name: str, est: PoseEstimate2D, received: Optional[float] = None, count: bool = True) -> None:
         sample = PoseSample.of(est, time.time() if received is None else received)
         with self.lock:
             r = self._robot(name)
@@ -156,7 +188,7 @@ class ViewState:
             if r.pose is not None and r.pose.frame_id != est.frame_id:
                 r.trail.clear()  # odom -> map: the earlier points were in another frame
             r.pose = sample
-            r.poses_seen += 1
+            r.poses_seen += count
             if self.trail:
                 last = r.trail[-1] if r.trail else None
                 if last is None or math.hypot(est.x - last[0], est.y - last[1]) >= self.trail_step:
@@ -232,12 +264,14 @@ class ViewState:
     def wanted_maps(self, now: float, last_fetch: dict[str, float], min_interval: float) -> list[tuple[str, int, str]]:
         """(robot, revision, kind) of maps newer than the one held, not fetched for min_interval s."""
         with self.lock:
-            return [(r.name, r.revision, r.kind) for r in self.robots.values()
-                    if r.revision > r.fetched and now - last_fetch.get(r.name, -math.inf) >= min_interval]
+            out = [(r.name, r.revision, r.kind) for r in self.robots.values()
+                   if r.revision > r.fetched and now - last_fetch.get(r.name, -math.inf) >= min_interval]
+        return sorted(out, key=lambda w: last_fetch.get(w[0], -math.inf))  # the longest waiting first
 
     def changes(self, cursor: Cursor) -> Changes:
         """What changed since ``cursor`` last looked; moves the cursor."""
         out = Changes()
+        self._settle()
         with self.lock:
             seen = cursor.seen
             if self.seq == seen:
@@ -257,6 +291,7 @@ class ViewState:
         return out
 
     def trail_of(self, name: str) -> list[tuple[float, float]]:
+        self._settle()
         with self.lock:
             r = self.robots.get(name)
             return list(r.trail) if r is not None else []
