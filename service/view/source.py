@@ -39,6 +39,9 @@ __all__ = ["ZenohSource"]
 
 log = logging.getLogger("zenloc.view")
 
+#: the share of a robot's worker time its map queries may take at most (a map that takes 0.2 s
+#: to make is asked for every 4 s at most)
+MAP_SHARE = 0.05
 #: a PoseEstimate2D is ~300 bytes; anything far bigger is not one
 MAX_POSE_BYTES = 16 << 10
 #: the map query a robot's sensor kind is asked with (what its pipeline can make)
@@ -64,7 +67,7 @@ class ZenohSource:
         self._subs: list = []
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
-        self._last_fetch: dict[str, float] = {}
+        self._next_fetch: dict[str, float] = {}   # robot -> when its map may be asked for again
         self.queries = 0          # queries sent (status, latency, maps, loops)
         self.map_queries = 0
 
@@ -116,7 +119,7 @@ class ZenohSource:
         try:
             return _robot_of(str(sample.key_expr)), wire.decode(sample.payload.to_bytes(), expected=expected)
         except (ProtoError, ZenlocError):
-            self.state.note_bad()
+            self.state.note_bad(str(sample.key_expr).rpartition("/")[2])
         except Exception:
             log.exception("unexpected error decoding %s", sample.key_expr)
         return None, None
@@ -126,7 +129,7 @@ class ZenohSource:
         try:
             name = _robot_of(str(sample.key_expr))
             if name is None or len(sample.payload) > MAX_POSE_BYTES:
-                self.state.note_bad()
+                self.state.note_bad("pose")
                 return
             self.state.offer_pose(name, sample.payload.to_bytes(), time.time())
         except Exception:
@@ -156,13 +159,16 @@ class ZenohSource:
                 rate = self.config.maps_per_s
                 tokens = min(max(1.0, rate), tokens + (now - last) * rate)
                 last = now
-                for name, revision, kind in self.state.wanted_maps(now, self._last_fetch,
-                                                                   self.config.map_min_interval):
+                for name, revision, kind in self.state.wanted_maps(now, self._next_fetch, 0.0):
                     if self._stop.is_set() or tokens < 1.0:
                         break
                     tokens -= 1.0
-                    self._last_fetch[name] = time.monotonic()
+                    t0 = time.monotonic()
                     self.fetch_map(name, revision, kind)
+                    took = time.monotonic() - t0
+                    # the map is made on the robot's worker, between two of its scans: a big map
+                    # is asked for less often, so the view takes at most MAP_SHARE of that worker
+                    self._next_fetch[name] = t0 + max(self.config.map_min_interval, took / MAP_SHARE)
             except Exception:  # a bug: keep following
                 log.exception("view: unexpected error in the query thread")
             self._stop.wait(0.05)
@@ -189,7 +195,7 @@ class ZenohSource:
             try:
                 st = wire.decode(data, expected=ServiceStatus)
             except (ProtoError, ZenlocError):
-                self.state.note_bad()
+                self.state.note_bad("status")
                 continue
             self.state.connected = True
             self.state.set_status(st.robots, version=st.version)
@@ -220,8 +226,10 @@ class ZenohSource:
                 try:
                     err = wire.decode(data, expected=ErrorReply)
                     log.debug("robot %s: no map (%s: %s)", name, err.code, err.message)
-                except (ProtoError, ZenlocError):
-                    self.state.note_bad()
+                except (ProtoError, ZenlocError):  # zenoh's own error: no answer in time
+                    self.state.note_unanswered()
+                    log.info("robot %s: its map query got no answer in %.0f s (%s); asked again at its next "
+                             "revision", name, self.config.query_timeout, bytes(data[:80]))
                 continue
             try:
                 if fmt == "png":
@@ -232,7 +240,7 @@ class ZenohSource:
                     layer = cloud_layer(name, revision, data)
             except (ProtoError, ZenlocError) as exc:
                 log.info("robot %s: map not shown: %s", name, exc)
-                self.state.note_bad()
+                self.state.note_bad("map")
                 continue
             self.state.set_map(layer)
         for _, ok, data in self._get(keys.loops(name))[:1]:
@@ -240,4 +248,4 @@ class ZenohSource:
                 try:
                     self.state.set_loops(name, wire.decode(data, expected=LoopClosures2D).segments)
                 except (ProtoError, ZenlocError):
-                    self.state.note_bad()
+                    self.state.note_bad("loops")

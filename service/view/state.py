@@ -133,6 +133,8 @@ class ViewState:
         self.robots: dict[str, RobotState] = {}
         self.seq = 0
         self.bad_messages = 0    # what arrived and could not be decoded (counted, ignored)
+        self.bad_by_kind: dict[str, int] = {}
+        self.unanswered = 0      # queries zenoh ended without an answer (timeouts)
         self.refused_robots = 0  # beyond max_robots
         self.service_version: Optional[str] = None
         self.connected = False
@@ -173,7 +175,7 @@ class ViewState:
             try:
                 est = wire.decode(data, expected=PoseEstimate2D)
             except (ProtoError, ZenlocError):
-                self.note_bad()
+                self.note_bad("pose")
                 continue
             self.set_pose(name, est, at, count=False)
 
@@ -256,17 +258,25 @@ class ViewState:
                 r.pose_query_ms = ms
                 r.status_seq = self._next()
 
-    def note_bad(self) -> None:
+    def note_bad(self, what: str) -> None:
+        """Something arrived that could not be read (counted by what it was, ignored)."""
         with self.lock:
             self.bad_messages += 1
+            self.bad_by_kind[what[:32]] = self.bad_by_kind.get(what[:32], 0) + 1
+
+    def note_unanswered(self) -> None:
+        with self.lock:
+            self.unanswered += 1
 
     # -- reading (consumers) ------------------------------------------------------------------
-    def wanted_maps(self, now: float, last_fetch: dict[str, float], min_interval: float) -> list[tuple[str, int, str]]:
-        """(robot, revision, kind) of maps newer than the one held, not fetched for min_interval s."""
+    def wanted_maps(self, now: float, next_fetch: dict[str, float], min_interval: float = 0.0
+                    ) -> list[tuple[str, int, str]]:
+        """(robot, revision, kind) of maps newer than the one held whose robot may be asked
+        again (``next_fetch[robot]`` passed, plus ``min_interval``), the longest waiting first."""
         with self.lock:
             out = [(r.name, r.revision, r.kind) for r in self.robots.values()
-                   if r.revision > r.fetched and now - last_fetch.get(r.name, -math.inf) >= min_interval]
-        return sorted(out, key=lambda w: last_fetch.get(w[0], -math.inf))  # the longest waiting first
+                   if r.revision > r.fetched and now >= next_fetch.get(r.name, -math.inf) + min_interval]
+        return sorted(out, key=lambda w: next_fetch.get(w[0], -math.inf))
 
     def changes(self, cursor: Cursor) -> Changes:
         """What changed since ``cursor`` last looked; moves the cursor."""

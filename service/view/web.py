@@ -5,7 +5,7 @@ WebSocket per open page.
     GET /view.js     static/view.js
     GET /healthz     {"robots": N, "connected": bool}
     WS  /ws          JSON messages, each {"t": kind, ...}:
-        hello    once: the service version, the frame rate
+        hello    once: the service version, the frame rate, whether a service answered yet
         frame    every 1/rate s while something moved: the newest pose of each robot that moved
                  (x, y, theta, cov_xx, cov_xy, cov_yy, stamp, frame_id, source), and "sent" (time.time())
         trail    once per robot, on connect: its recent trajectory
@@ -73,7 +73,8 @@ def encode_changes(ch: Changes, state: ViewState, first: bool) -> list[str]:
         out.append(json.dumps({"t": "frame", "poses": poses, "sent": time.time()}, separators=(",", ":")))
     if ch.status:
         out.append(json.dumps({"t": "status", "rows": [_status_row(r) for r in ch.status],
-                               "bad_messages": state.bad_messages}))
+                               "bad_messages": state.bad_messages, "bad_by_kind": state.bad_by_kind,
+                               "unanswered": state.unanswered, "connected": state.connected}))
     return out
 
 
@@ -108,7 +109,8 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
         cursor = Cursor()
         first = True
         try:
-            await websocket.send_text(json.dumps({"t": "hello", "version": state.service_version, "rate": rate}))
+            await websocket.send_text(json.dumps({"t": "hello", "version": state.service_version, "rate": rate,
+                                                  "connected": state.connected}))
             next_at = time.monotonic()
             while not stopping.is_set():
                 for text in encode_changes(state.changes(cursor), state, first):

@@ -236,6 +236,7 @@
     switch (msg.t) {
       case "hello":
         document.getElementById("version").textContent = msg.version ? `(service ${msg.version})` : "";
+        if (!msg.connected) document.getElementById("conn").textContent = "no service has answered yet";
         break;
       case "frame":
         for (const [name, p] of Object.entries(msg.poses)) {
@@ -270,8 +271,15 @@
         needDraw = true;
         break;
       case "status":
+        document.getElementById("conn").textContent = "live";
         onStatus(msg.rows);
-        document.getElementById("note").textContent = msg.bad_messages ? `${msg.bad_messages} undecodable messages ignored` : "";
+        {
+          const notes = [];
+          if (msg.bad_messages) notes.push(`${msg.bad_messages} unreadable messages ignored (` +
+            Object.entries(msg.bad_by_kind || {}).map(([k, v]) => `${k} ${v}`).join(", ") + ")");
+          if (msg.unanswered) notes.push(`${msg.unanswered} map queries without an answer in time`);
+          document.getElementById("note").textContent = notes.join("; ");
+        }
         break;
     }
   }
