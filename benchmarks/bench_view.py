@@ -1,7 +1,7 @@
 """The view's cost and latency: `zenloc view` (a process of its own) following N simulated
 robots in real time, with one page WebSocket and one Foxglove client subscribed to everything.
 
-    .venv/bin/python benchmarks/bench_view.py [--robots 8 100] [--seconds 20] [--hz 20] [--json FILE]
+    .venv/bin/python benchmarks/bench_view.py [--robots 8 100] [--seconds 20] [--hz 20] [--rate 20] [--json FILE]
 
 The simulated service (this process, one zenoh session listening on loopback) publishes what
 the real one does, at the real rates: each robot's PoseEstimate2D on zenloc/<robot>/pose at
@@ -203,14 +203,14 @@ def _foxglove_client(port: int, stop: threading.Event, out: dict) -> None:
 
 
 def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglove: bool = True,
-            page: bool = True) -> dict:
+            page: bool = True, rate: float = 20.0) -> dict:
     from client.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim = SimService(endpoint, robots, hz)
     port, fox = free_port(), free_port()
     view = subprocess.Popen([sys.executable, "-m", "service", "view", "--connect", endpoint, "--port", str(port),
-                             "--foxglove-port", str(fox), "--log-level", "WARNING"]
+                             "--foxglove-port", str(fox), "--rate", str(rate), "--log-level", "WARNING"]
                             + ([] if foxglove else ["--no-foxglove"]), cwd=ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     stop = threading.Event()
@@ -258,7 +258,7 @@ def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglov
         a = np.asarray(lat) * 1e3
         return [float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())] if len(a) else [None] * 3
 
-    return {"robots": robots, "hz": hz, "seconds": wall, "cpu_percent": 100 * (cpu1 - cpu0) / wall,
+    return {"robots": robots, "hz": hz, "rate": rate, "seconds": wall, "cpu_percent": 100 * (cpu1 - cpu0) / wall,
             "published_per_s": (published1 - published0) / wall, "page_frames_per_s": page["frames"] / wall,
             "page_poses_per_s": page["poses"] / wall, "page_latency_ms": pct(page["lat"]),
             "foxglove_poses_per_s": foxo["poses"] / wall, "foxglove_latency_ms": pct(foxo["lat"]),
@@ -273,18 +273,19 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-foxglove", action="store_true", help="the view without its Foxglove server")
     ap.add_argument("--no-page", action="store_true", help="no page client connected")
+    ap.add_argument("--rate", type=float, default=20.0, help="the view's frames per second (zenloc view --rate)")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
-    results = [run_one(n, args.seconds, args.hz, foxglove=not args.no_foxglove, page=not args.no_page)
+    results = [run_one(n, args.seconds, args.hz, foxglove=not args.no_foxglove, page=not args.no_page, rate=args.rate)
                for n in args.robots]
 
     def f(v, d=1):
         return "-" if v is None else f"{v:.{d}f}"
 
-    rows = [[r["robots"], f(r["cpu_percent"]), f(r["published_per_s"], 0), f(r["page_frames_per_s"]),
+    rows = [[r["robots"], f(r["rate"], 0), f(r["cpu_percent"]), f(r["published_per_s"], 0), f(r["page_frames_per_s"]),
              f(r["page_poses_per_s"], 0), " / ".join(f(v) for v in r["page_latency_ms"]),
              f(r["foxglove_poses_per_s"], 0), " / ".join(f(v) for v in r["foxglove_latency_ms"])] for r in results]
-    print_table(["robots", "view CPU (% of a core)", "poses published/s", "page frames/s", "page poses/s",
+    print_table(["robots", "view frames/s (--rate)", "view CPU (% of a core)", "poses published/s", "page frames/s", "page poses/s",
                  "page latency p50 / p99 / max (ms)", "Foxglove poses/s", "Foxglove latency p50 / p99 / max (ms)"],
                 rows, args.markdown)
     for r in results:

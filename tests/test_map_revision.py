@@ -32,7 +32,10 @@ def test_revision_follows_keyframes_and_loops_answer(harness):  # noqa: F811
         h.send("r1", odom(i, x=x))
         h.send("r1", scan(i, x=x))
     h.idle(r1=16)
-    got = revs.wait_count(3)
+    final = h.service.robot("r1").revision
+    assert final >= 3
+    assert revs.wait_for(lambda items: len(items) >= final)   # every revision published arrives
+    got = revs.snapshot()
     assert [r.revision for r in got] == list(range(1, len(got) + 1))
     assert got[-1].keyframes > first[0].keyframes
     ok, loops = h.get_one(keys.loops("r1"))

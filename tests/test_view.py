@@ -235,3 +235,19 @@ def test_a_3d_robot_gets_a_point_cloud_channel(tmp_path):
             pc = message_class(schema.name, schema.data).FromString(message.data)
             assert pc.point_stride == 12 and [fl.name for fl in pc.fields] == ["x", "y", "z"]
             assert np.allclose(np.frombuffer(pc.data, "<f4").reshape(-1, 3), cloud)
+
+
+def test_maps_are_wanted_only_after_a_revision_and_when_the_robot_may_be_asked():
+    state = ViewState()
+    state.set_pose("a", _est(1.0, 0.0))
+    state.set_pose("b", _est(1.0, 0.0))
+    assert state.wanted_maps(100.0, {}) == []                     # no revision announced: no query
+    state.announce("a", 3, "laser2d")
+    state.announce("b", 1, "turntable")
+    nxt = {"a": 50.0, "b": 90.0}
+    assert state.wanted_maps(100.0, nxt) == [("a", 3, "laser2d"), ("b", 1, "turntable")]  # longest waiting first
+    assert state.wanted_maps(80.0, nxt) == [("a", 3, "laser2d")]  # b may not be asked yet
+    state.mark_fetched("a", 3)
+    assert state.wanted_maps(100.0, nxt) == [("b", 1, "turntable")]
+    state.announce("a", 2, None)                                  # an older revision changes nothing
+    assert [w[0] for w in state.wanted_maps(100.0, nxt)] == ["b"]

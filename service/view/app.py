@@ -105,8 +105,7 @@ class ViewProcess:
 
         self.source.start()   # first: a wrong login fails here, before anything listens
         c = self.config
-        self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients).start()
-        if c.foxglove_port is not None:
+        if c.foxglove_port is not None:  # before the page: once the page answers, everything does
             import foxglove  # noqa: PLC0415
 
             from service.view.foxglove_bridge import FoxgloveChannels  # noqa: PLC0415
@@ -116,6 +115,7 @@ class ViewProcess:
                                                          context=ctx)
             self.channels = FoxgloveChannels(ctx, self.state, skip_unwatched=True)
             self.loop = FrameLoop(self.state, self.channels.publish, c.rate, "zenloc-view-foxglove").start()
+        self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients).start()
         log.info("zenloc view on %s%s", self.web.url,
                  f", Foxglove on ws://{c.host}:{self.foxglove_port}" if self.foxglove_server else "")
 

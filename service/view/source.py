@@ -220,17 +220,22 @@ class ZenohSource:
         fmt = MAP_FORMAT.get(kind, "png")
         self.map_queries += 1
         replies = self._get(f"{keys.map(name)}?format={fmt}")
-        self.state.mark_fetched(name, revision)
+        if not replies:
+            self.state.note_unanswered()
+            return
         for _, ok, data in replies[:1]:
             if not ok:
                 try:
                     err = wire.decode(data, expected=ErrorReply)
-                    log.debug("robot %s: no map (%s: %s)", name, err.code, err.message)
                 except (ProtoError, ZenlocError):  # zenoh's own error: no answer in time
                     self.state.note_unanswered()
-                    log.info("robot %s: its map query got no answer in %.0f s (%s); asked again at its next "
-                             "revision", name, self.config.query_timeout, bytes(data[:80]))
+                    log.info("robot %s: its map query got no answer in %.0f s (%s); asked again later",
+                             name, self.config.query_timeout, bytes(data[:80]))
+                    return   # not marked fetched: asked again once its next_fetch passed
+                log.debug("robot %s: no map (%s: %s)", name, err.code, err.message)
+                self.state.mark_fetched(name, revision)  # an answer: not asked again before a new revision
                 continue
+            self.state.mark_fetched(name, revision)
             try:
                 if fmt == "png":
                     layer = occupancy_layer(name, revision, data)

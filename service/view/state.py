@@ -86,7 +86,7 @@ class RobotState:
     loops: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     status: Optional[RobotStatus] = None
     kind: str = "laser2d"
-    revision: int = 0            # the newest MapRevision announced
+    revision: int = -1           # the newest MapRevision announced (0: it has a map, revision unknown)
     fetched: int = -1            # the revision of the map we hold (-1: none asked for yet)
     scans_per_s: Optional[float] = None
     pose_query_ms: Optional[float] = None
