@@ -26,7 +26,8 @@ log = logging.getLogger("zenloc.view")
 
 
 class FrameLoop:
-    """Every 1/rate s, what changed in ``state`` since the last frame goes to ``publish``."""
+    """Every 1/rate s, what changed in ``state`` since the last frame goes to ``publish`` (None:
+    only decode what arrived, for the pages)."""
 
     def __init__(self, state: ViewState, publish, rate: float, name: str):
         self.state, self.publish, self.period = state, publish, 1.0 / rate
@@ -53,10 +54,10 @@ class FrameLoop:
             self._stop.wait(max(0.0, delay))
 
     def flush(self) -> None:
-        ch = self.state.changes(self.cursor)
-        if ch:
+        ch = self.state.changes(self.cursor)  # settles: decodes what arrived, for every consumer
+        if ch and self.publish is not None:
             self.publish(ch)
-            self.frames += 1
+        self.frames += 1
 
     def close(self) -> None:
         self._stop.set()
@@ -114,7 +115,10 @@ class ViewProcess:
             self.foxglove_server = foxglove.start_server(name="zenloc", host=c.host, port=c.foxglove_port,
                                                          context=ctx)
             self.channels = FoxgloveChannels(ctx, self.state, skip_unwatched=True)
-            self.loop = FrameLoop(self.state, self.channels.publish, c.rate, "zenloc-view-foxglove").start()
+        # the frame clock: decodes what arrived once per frame (the pages read what it decoded)
+        # and feeds Foxglove
+        self.loop = FrameLoop(self.state, self.channels.publish if self.channels else None, c.rate,
+                              "zenloc-view-frames").start()
         self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients).start()
         log.info("zenloc view on %s%s", self.web.url,
                  f", Foxglove on ws://{c.host}:{self.foxglove_port}" if self.foxglove_server else "")

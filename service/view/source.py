@@ -166,6 +166,7 @@ class ZenohSource:
                     t0 = time.monotonic()
                     self.fetch_map(name, revision, kind)
                     took = time.monotonic() - t0
+                    self.state.set_map_latency(name, took * 1e3)
                     # the map is made on the robot's worker, between two of its scans: a big map
                     # is asked for less often, so the view takes at most MAP_SHARE of that worker
                     self._next_fetch[name] = t0 + max(self.config.map_min_interval, took / MAP_SHARE)

@@ -90,6 +90,7 @@ class RobotState:
     fetched: int = -1            # the revision of the map we hold (-1: none asked for yet)
     scans_per_s: Optional[float] = None
     pose_query_ms: Optional[float] = None
+    map_query_ms: Optional[float] = None   # how long its last map took to come (made on its worker)
     # the global sequence number of each part's last change
     pose_seq: int = 0
     tf_seq: int = 0
@@ -258,6 +259,13 @@ class ViewState:
                 r.pose_query_ms = ms
                 r.status_seq = self._next()
 
+    def set_map_latency(self, name: str, ms: float) -> None:
+        with self.lock:
+            r = self.robots.get(name)
+            if r is not None:
+                r.map_query_ms = ms
+                r.status_seq = self._next()
+
     def note_bad(self, what: str) -> None:
         """Something arrived that could not be read (counted by what it was, ignored)."""
         with self.lock:
@@ -278,10 +286,16 @@ class ViewState:
                    if r.revision > r.fetched and now >= next_fetch.get(r.name, -math.inf) + min_interval]
         return sorted(out, key=lambda w: next_fetch.get(w[0], -math.inf))
 
-    def changes(self, cursor: Cursor) -> Changes:
-        """What changed since ``cursor`` last looked; moves the cursor."""
-        out = Changes()
+    def settle(self) -> None:
+        """Decode what was offered (the view's frame clock calls it once per frame)."""
         self._settle()
+
+    def changes(self, cursor: Cursor, settle: bool = True) -> Changes:
+        """What changed since ``cursor`` last looked; moves the cursor. ``settle=False``: only
+        what the frame clock decoded (a page's loop: one decode per robot per frame, whoever reads)."""
+        out = Changes()
+        if settle:
+            self._settle()
         with self.lock:
             seen = cursor.seen
             if self.seq == seen:
@@ -301,7 +315,6 @@ class ViewState:
         return out
 
     def trail_of(self, name: str) -> list[tuple[float, float]]:
-        self._settle()
         with self.lock:
             r = self.robots.get(name)
             return list(r.trail) if r is not None else []

@@ -44,7 +44,8 @@ def _static(name: str) -> bytes:
 
 def _status_row(r: RobotState) -> dict:
     st = r.status
-    row: dict = {"name": r.name, "scans_per_s": r.scans_per_s, "pose_query_ms": r.pose_query_ms}
+    row: dict = {"name": r.name, "scans_per_s": r.scans_per_s, "pose_query_ms": r.pose_query_ms,
+                 "map_query_ms": r.map_query_ms}
     if st is not None:
         row.update(scans=st.scans_processed, refused=dict(st.errors_by_code), keyframes=st.keyframes,
                    queue=st.queue_depth, mode=st.mode, localized=st.localized,
@@ -113,7 +114,7 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
                                                   "connected": state.connected}))
             next_at = time.monotonic()
             while not stopping.is_set():
-                for text in encode_changes(state.changes(cursor), state, first):
+                for text in encode_changes(state.changes(cursor, settle=False), state, first):
                     await websocket.send_text(text)
                 first = False
                 next_at += period

@@ -225,6 +225,7 @@
       r.row.innerHTML = "";
       for (const text of [row.name + mode, fmt(row.scans_per_s, 1), refused || "0",
                           row.pose_query_ms === null ? "-" : `${fmt(row.pose_query_ms, 2)} ms`,
+                          row.map_query_ms === null ? "-" : `${fmt(row.map_query_ms, 0)} ms`,
                           row.keyframes === undefined ? "-" : row.keyframes, loops, precision]) {
         const td = document.createElement("td");
         td.textContent = text;
