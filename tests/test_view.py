@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import json
 import math
+import threading
 import time
 
 import numpy as np
@@ -251,3 +252,39 @@ def test_maps_are_wanted_only_after_a_revision_and_when_the_robot_may_be_asked()
     assert state.wanted_maps(100.0, nxt) == [("b", 1, "turntable")]
     state.announce("a", 2, None)                                  # an older revision changes nothing
     assert [w[0] for w in state.wanted_maps(100.0, nxt)] == ["b"]
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_record_and_view_commands(tmp_path):
+    """`zenloc record --seconds` writes a file MCAP can read; `zenloc view` that cannot reach
+    a service in client mode exits 5 (unavailable); bad options exit 2."""
+    from mcap.reader import make_reader
+    from typer.testing import CliRunner
+
+    from client.session import free_port
+    from service.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "cli.mcap"
+    with contextlib.ExitStack() as stack:
+        h = Harness(stack)
+        _drive(h, "r1", 0, 4)
+        h.idle(r1=8)
+        ep = h.service.settings.listen[0]
+        sender = threading.Thread(target=lambda: [(_drive(h, "r1", i, 1, step=0.1), time.sleep(0.1))
+                                                  for i in range(10, 30)],
+                                  daemon=True)
+        sender.start()
+        r = runner.invoke(app, ["record", str(out), "--connect", ep, "--seconds", "2.5", "--map-interval", "0.2"])
+        sender.join(10)
+    assert r.exit_code == 0, r.output
+    assert "messages on" in r.output
+    with open(out, "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert {"/tf", "/r1/pose", "/r1/odometry"} <= topics, topics
+    r = runner.invoke(app, ["view", "--mode", "client", "--connect", f"tcp/127.0.0.1:{free_port()}", "--port", "0",
+                            "--no-foxglove"])
+    assert r.exit_code == 5, r.output
+    r = runner.invoke(app, ["view", "--rate", "2", "--port", "0"])
+    assert r.exit_code == 2, r.output
