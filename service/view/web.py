@@ -153,7 +153,10 @@ class WebServer:
         self.stopping = threading.Event()
         self.app = make_app(state, rate, max_clients, self.stopping)
         self.server = uvicorn.Server(uvicorn.Config(self.app, log_level="warning", lifespan="off",
-                                                    timeout_graceful_shutdown=1, ws_ping_interval=20))
+                                                    timeout_graceful_shutdown=1, ws_ping_interval=20,
+                                                    # small JSON frames 20 times a second: compressing
+                                                    # them costs more CPU than the bytes are worth
+                                                    ws_per_message_deflate=False))
         self.thread: Optional[threading.Thread] = None
 
     @property
