@@ -29,8 +29,9 @@ class FrameLoop:
     """Every 1/rate s, what changed in ``state`` since the last frame goes to ``publish`` (None:
     only decode what arrived, for the pages)."""
 
-    def __init__(self, state: ViewState, publish, rate: float, name: str):
+    def __init__(self, state: ViewState, publish, rate: float, name: str, after=None):
         self.state, self.publish, self.period = state, publish, 1.0 / rate
+        self.after = after  # called after each frame (the pages' tick)
         self.cursor = Cursor()
         self.frames = 0
         self._stop = threading.Event()
@@ -58,6 +59,8 @@ class FrameLoop:
         if ch and self.publish is not None:
             self.publish(ch)
         self.frames += 1
+        if self.after is not None:
+            self.after()
 
     def close(self) -> None:
         self._stop.set()
@@ -115,11 +118,12 @@ class ViewProcess:
             self.foxglove_server = foxglove.start_server(name="zenloc", host=c.host, port=c.foxglove_port,
                                                          context=ctx)
             self.channels = FoxgloveChannels(ctx, self.state, skip_unwatched=True)
-        # the frame clock: decodes what arrived once per frame (the pages read what it decoded)
-        # and feeds Foxglove
+        self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients)
+        # the frame clock: decodes what arrived once per frame, feeds Foxglove, then tells the
+        # pages to send what it decoded
         self.loop = FrameLoop(self.state, self.channels.publish if self.channels else None, c.rate,
-                              "zenloc-view-frames").start()
-        self.web = WebServer(self.state, c.host, c.port, c.rate, c.max_clients).start()
+                              "zenloc-view-frames", after=self.web.notify).start()
+        self.web.start()
         log.info("zenloc view on %s%s", self.web.url,
                  f", Foxglove on ws://{c.host}:{self.foxglove_port}" if self.foxglove_server else "")
 

@@ -14,7 +14,9 @@ WebSocket per open page.
         status   when its counters changed: the status table's rows
 
 Each page has its own cursor on the ViewState, so a slow page only delays itself, and what it
-gets is coalesced: one pose per robot per frame, however fast robots publish.
+gets is coalesced: one pose per robot per frame, however fast robots publish. Pages send on
+the frame clock's tick (``WebServer.notify``, from app.py's FrameLoop, right after it decoded
+what arrived), so a pose waits for one frame, not for two unaligned clocks.
 """
 
 from __future__ import annotations
@@ -90,6 +92,17 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
     pages = {name: _static(name) for name in _STATIC}
     clients: set = set()
     period = 1.0 / rate
+    # the frame clock's ticks (FrameLoop, another thread): each page sends right after one
+    ticker: dict = {"loop": None, "event": asyncio.Event()}
+
+    def tick() -> None:  # on the event loop
+        event, ticker["event"] = ticker["event"], asyncio.Event()
+        event.set()
+
+    def notify() -> None:  # from any thread
+        loop = ticker["loop"]
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(tick)
 
     async def index(request):
         return Response(pages["index.html"], media_type="text/html; charset=utf-8")
@@ -106,23 +119,23 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
             await websocket.close(code=1013)
             return
         await websocket.accept()
+        ticker["loop"] = asyncio.get_running_loop()
         clients.add(websocket)
         cursor = Cursor()
         first = True
         try:
             await websocket.send_text(json.dumps({"t": "hello", "version": state.service_version, "rate": rate,
                                                   "connected": state.connected}))
-            next_at = time.monotonic()
             while not stopping.is_set():
                 for text in encode_changes(state.changes(cursor, settle=False), state, first):
                     await websocket.send_text(text)
                 first = False
-                next_at += period
-                delay = next_at - time.monotonic()
-                if delay < -period:  # behind (a slow page): skip frames rather than queue them
-                    next_at = time.monotonic()
-                    delay = 0.0
-                await asyncio.sleep(max(0.0, delay))
+                # the next frame clock's tick (a slow page misses ticks: it skips frames, never
+                # queues them); without a clock (tests), every period
+                try:
+                    await asyncio.wait_for(ticker["event"].wait(), 2 * period if app.state.clocked else period)
+                except asyncio.TimeoutError:
+                    pass
             await websocket.close(code=1001)  # going away: the view stops
         except (WebSocketDisconnect, ConnectionError, RuntimeError, asyncio.CancelledError):
             pass
@@ -132,6 +145,8 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
     app = Starlette(routes=[Route("/", index), Route("/view.js", script), Route("/healthz", health),
                             WebSocketRoute("/ws", ws)])
     app.state.clients = clients
+    app.state.notify = notify
+    app.state.clocked = False   # set once a frame clock calls notify
     return app
 
 
@@ -158,6 +173,11 @@ class WebServer:
                                                     # them costs more CPU than the bytes are worth
                                                     ws_per_message_deflate=False))
         self.thread: Optional[threading.Thread] = None
+
+    def notify(self) -> None:
+        """A frame is ready (the frame clock, after it decoded what arrived): pages send it now."""
+        self.app.state.clocked = True
+        self.app.state.notify()
 
     @property
     def url(self) -> str:
