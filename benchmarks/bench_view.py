@@ -181,7 +181,7 @@ def _foxglove_client(port: int, stop: threading.Event, out: dict) -> None:
     sys.path.insert(0, str(ROOT))
     from tests.view_support import FoxgloveClient
 
-    client = FoxgloveClient(port)
+    client = FoxgloveClient(port, decode=lambda topic: topic.endswith("/pose"))  # the rest counted only
     try:
         deadline = time.monotonic() + 3
         while time.monotonic() < deadline:

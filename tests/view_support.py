@@ -104,7 +104,7 @@ def message_class(schema_name: str, schema: bytes):
 class FoxgloveClient:
     """The Foxglove WebSocket protocol's client side, as far as subscribing and decoding go."""
 
-    def __init__(self, port: int):
+    def __init__(self, port: int, decode=None):
         from websockets.sync.client import connect
 
         self._connection = connect(f"ws://127.0.0.1:{port}", subprotocols=FOXGLOVE_SUBPROTOCOLS, open_timeout=10,
@@ -116,6 +116,8 @@ class FoxgloveClient:
         self.messages: dict[str, list] = {}     # topic -> decoded messages
         self.received: dict[str, list] = {}     # topic -> time.time() each arrived
         self.server_info = None
+        self.decode = decode                     # topic -> bool: decode it (None: every topic)
+        self.counts: dict[str, int] = {}         # topic -> messages received
 
     def _handle(self, frame) -> None:
         if isinstance(frame, str):
@@ -133,8 +135,10 @@ class FoxgloveClient:
             sub, _log_time = struct.unpack_from("<IQ", frame, 1)
             channel = self.subscribed[sub]
             topic = self.channels[channel]["topic"]
-            self.messages.setdefault(topic, []).append(self.classes[channel].FromString(bytes(frame[13:])))
-            self.received.setdefault(topic, []).append(time.time())
+            self.counts[topic] = self.counts.get(topic, 0) + 1
+            if self.decode is None or self.decode(topic):
+                self.messages.setdefault(topic, []).append(self.classes[channel].FromString(bytes(frame[13:])))
+                self.received.setdefault(topic, []).append(time.time())
 
     def pump(self, seconds: float) -> None:
         deadline = time.monotonic() + seconds
