@@ -26,6 +26,7 @@ import math
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -209,10 +210,11 @@ def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglov
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sim = SimService(endpoint, robots, hz)
     port, fox = free_port(), free_port()
+    errors = tempfile.TemporaryFile()  # a file, not a pipe: an unread pipe would stall the view
     view = subprocess.Popen([sys.executable, "-m", "service", "view", "--connect", endpoint, "--port", str(port),
                              "--foxglove-port", str(fox), "--rate", str(rate), "--log-level", "WARNING"]
                             + ([] if foxglove else ["--no-foxglove"]), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=errors)
     stop = threading.Event()
     want_page = page
     page = {"frames": 0, "poses": 0, "lat": [], "measure": False}
@@ -222,15 +224,17 @@ def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglov
         sim.start()
         import urllib.request
 
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 120  # a loaded machine: its imports alone can take tens of seconds
         while True:
             try:
-                urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1).read()
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2).read()
                 break
             except OSError:
-                if time.monotonic() > deadline or view.poll() is not None:
-                    raise RuntimeError(f"the view did not start: {view.stderr.read().decode()[-2000:]}")
-                time.sleep(0.2)
+                pass
+            if time.monotonic() > deadline or view.poll() is not None:
+                errors.seek(0)
+                raise RuntimeError(f"the view did not start: {errors.read().decode()[-2000:]}")
+            time.sleep(0.2)
         threads = ([threading.Thread(target=_page_client, args=(f"ws://127.0.0.1:{port}/ws", stop, page), daemon=True)]
                    if want_page else []) + \
             ([threading.Thread(target=_foxglove_client, args=(fox, stop, foxo), daemon=True)] if foxglove else [])
@@ -252,6 +256,7 @@ def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglov
         except subprocess.TimeoutExpired:
             view.kill()
         sim.close()
+        errors.close()
     wall = t1 - t0
 
     def pct(lat):
