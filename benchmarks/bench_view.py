@@ -1,7 +1,7 @@
 """The view's cost and latency: `zenloc view` (a process of its own) following N simulated
 robots in real time, with one page WebSocket and one Foxglove client subscribed to everything.
 
-    .venv/bin/python benchmarks/bench_view.py [--robots 8 100] [--seconds 20] [--hz 20] [--rate 20] [--json FILE]
+    .venv/bin/python benchmarks/bench_view.py [--robots 8 100] [--seconds 20] [--hz 20] [--rate 12] [--json FILE]
 
 The simulated service (this process, one zenoh session listening on loopback) publishes what
 the real one does, at the real rates: each robot's PoseEstimate2D on zenloc/<robot>/pose at
@@ -204,7 +204,7 @@ def _foxglove_client(port: int, stop: threading.Event, out: dict) -> None:
 
 
 def run_one(robots: int, seconds: float, hz: float, warmup: float = 4.0, foxglove: bool = True,
-            page: bool = True, rate: float = 20.0) -> dict:
+            page: bool = True, rate: float = 12.0) -> dict:
     from client.session import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -278,16 +278,19 @@ def main() -> None:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-foxglove", action="store_true", help="the view without its Foxglove server")
     ap.add_argument("--no-page", action="store_true", help="no page client connected")
-    ap.add_argument("--rate", type=float, default=20.0, help="the view's frames per second (zenloc view --rate)")
+    ap.add_argument("--rate", type=float, default=12.0, help="the view's frames per second (zenloc view --rate)")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
     results = [run_one(n, args.seconds, args.hz, foxglove=not args.no_foxglove, page=not args.no_page, rate=args.rate)
                for n in args.robots]
 
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+
     def f(v, d=1):
         return "-" if v is None else f"{v:.{d}f}"
 
-    rows = [[r["robots"], f(r["rate"], 0), f(r["cpu_percent"]), f(r["published_per_s"], 0), f(r["page_frames_per_s"]),
+    rows = [[str(r["robots"]), f(r["rate"], 0), f(r["cpu_percent"]), f(r["published_per_s"], 0), f(r["page_frames_per_s"]),
              f(r["page_poses_per_s"], 0), " / ".join(f(v) for v in r["page_latency_ms"]),
              f(r["foxglove_poses_per_s"], 0), " / ".join(f(v) for v in r["foxglove_latency_ms"])] for r in results]
     print_table(["robots", "view frames/s (--rate)", "view CPU (% of a core)", "poses published/s", "page frames/s", "page poses/s",
@@ -297,8 +300,6 @@ def main() -> None:
         print(f"robots {r['robots']}: service queries in {r['seconds']:.0f} s + warm-up: {r['service_queries']}")
         if r["robots"] <= 8 and r["cpu_percent"] > CPU_TARGET:
             print(f"  over the target: {r['cpu_percent']:.1f} % > {CPU_TARGET} % of one core")
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
 
 
 if __name__ == "__main__":

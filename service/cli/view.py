@@ -60,7 +60,7 @@ def view(
     port: int = typer.Option(8080, "--port", help="the page's port (0: a free one)"),
     foxglove_port: int = typer.Option(8765, "--foxglove-port", help="Foxglove WebSocket port (0: a free one)"),
     no_foxglove: bool = typer.Option(False, "--no-foxglove", help="no Foxglove server"),
-    rate: float = typer.Option(20.0, "--rate", help=RATE_HELP),
+    rate: float = typer.Option(12.0, "--rate", help=RATE_HELP + "; at least 10"),
     status_every: float = typer.Option(1.0, "--status-every", help="seconds between status queries"),
     map_interval: float = typer.Option(2.0, "--map-interval", help=MAP_INTERVAL_HELP),
     log_level: str = typer.Option("INFO", "--log-level"),

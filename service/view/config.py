@@ -39,8 +39,9 @@ class ViewConfig(BaseModel):
     port: int = Field(8080, ge=0, le=65535, description="the page's port (0: a free one)")
     foxglove_port: Optional[int] = Field(8765, ge=0, le=65535,
                                          description="Foxglove WebSocket port (0: a free one; None: off)")
-    rate: float = Field(20.0, ge=10.0, le=100.0, description="frames per second to the page and Foxglove: "
-                        "each carries the newest pose of every robot that moved since the last")
+    rate: float = Field(12.0, ge=10.0, le=100.0, description="frames per second to the page and Foxglove: "
+                        "each carries the newest pose of every robot that moved since the last (12: 8 robots "
+                        "cost ~9 % of a core with a page and Foxglove watching, 20: ~11 %; docs/view.md)")
     max_clients: int = Field(32, ge=1, description="page WebSocket clients at once")
 
 

@@ -81,7 +81,7 @@ def encode_changes(ch: Changes, state: ViewState, first: bool) -> list[str]:
     return out
 
 
-def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
+def make_app(state: ViewState, rate: float = 12.0, max_clients: int = 32,
              stopping: Optional[threading.Event] = None):
     from starlette.applications import Starlette  # noqa: PLC0415
     from starlette.responses import JSONResponse, Response  # noqa: PLC0415
@@ -153,7 +153,7 @@ def make_app(state: ViewState, rate: float = 20.0, max_clients: int = 32,
 class WebServer:
     """uvicorn on its own thread, on a socket bound here (port 0: a free one; ``port`` tells)."""
 
-    def __init__(self, state: ViewState, host: str = "127.0.0.1", port: int = 8080, rate: float = 20.0,
+    def __init__(self, state: ViewState, host: str = "127.0.0.1", port: int = 8080, rate: float = 12.0,
                  max_clients: int = 32):
         import uvicorn  # noqa: PLC0415
 
