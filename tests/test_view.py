@@ -288,3 +288,35 @@ def test_record_and_view_commands(tmp_path):
     assert r.exit_code == 5, r.output
     r = runner.invoke(app, ["view", "--rate", "2", "--port", "0"])
     assert r.exit_code == 2, r.output
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_garbage_on_the_keys_the_view_follows_is_counted_and_ignored():
+    """Bytes that are no message, a valid message of the wrong type, an oversized payload: the
+    view counts them by kind, and the real robot's pose still reaches the page's state."""
+    from proto import keys, wire
+    from proto.models import Odometry2D
+
+    with contextlib.ExitStack() as stack:
+        h = Harness(stack)
+        view = stack.enter_context(ViewProcess(ViewConfig(source=_source(h), port=0, foxglove_port=None)))
+        time.sleep(0.5)
+        wrong_type = wire.encode(Odometry2D(stamp=1.0, x=0.0, y=0.0, theta=0.0))
+        for key, payload in ((keys.pose("evil"), b"\x00garbage"), (keys.pose("evil"), wrong_type),
+                             (keys.pose("evil"), bytes(100_000)), (keys.tf("evil"), b"ZL\x01"),
+                             (keys.revision("evil"), wrong_type), ("zenloc/evil/pose", b"")):
+            # from the service's own session: the view's peer (the harness's client is not
+            # routed on to it)
+            h.service.session.put(key, payload)
+        _drive(h, "r1", 0, 3)
+        h.idle(r1=6)
+        # the oversized pose at once; of the three undecodable poses only the newest is ever
+        # decoded (the older ones were coalesced away unread); the tf and the revision
+        assert wait_for(lambda: view.state.bad_by_kind == {"pose": 2, "tf": 1, "revision": 1}, 10), \
+            view.state.bad_by_kind
+        assert wait_for(lambda: view.state.robots.get("r1") and view.state.robots["r1"].pose, 10)
+        assert view.state.robots.get("evil") is None or view.state.robots["evil"].pose is None
+        import urllib.request
+
+        assert json.loads(urllib.request.urlopen(view.url + "healthz", timeout=5).read())["connected"]
