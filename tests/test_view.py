@@ -171,7 +171,7 @@ def test_foxglove_websocket_channels_decode_with_their_schemas():
         assert grid.column_count == held.width and len(grid.data) == held.width * held.height
         assert abs(grid.cell_size.x - held.resolution) < 1e-12 and grid.fields[0].name == "occupancy"
         traj = client.messages["/r1/trajectory"][-1].poses   # sampled at the frame rate: the bursts here give few
-        assert len(traj) >= 2 and traj[-1].position.x <= latest.x + 1e-9
+        assert len(traj) >= 2 and abs(traj[-1].position.x - latest.x) < 0.05   # ends where the robot is
         assert client.messages["/r1/loops"][-1].entities[0].id == "loop_closures"
 
 
