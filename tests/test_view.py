@@ -171,7 +171,9 @@ def test_foxglove_websocket_channels_decode_with_their_schemas():
         assert grid.column_count == held.width and len(grid.data) == held.width * held.height
         assert abs(grid.cell_size.x - held.resolution) < 1e-12 and grid.fields[0].name == "occupancy"
         traj = client.messages["/r1/trajectory"][-1].poses   # sampled at the frame rate: the bursts here give few
-        assert len(traj) >= 2 and abs(traj[-1].position.x - latest.x) < 0.05   # ends where the robot is
+        # a snapshot every 2 s: points of the drive (y = 0, x up to where the robot is now)
+        assert len(traj) >= 2 and all(abs(q.position.y) < 0.05 and -0.05 < q.position.x < latest.x + 0.05
+                                      for q in traj)
         assert client.messages["/r1/loops"][-1].entities[0].id == "loop_closures"
 
 
