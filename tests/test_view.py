@@ -303,7 +303,8 @@ def test_garbage_on_the_keys_the_view_follows_is_counted_and_ignored():
     with contextlib.ExitStack() as stack:
         h = Harness(stack)
         view = stack.enter_context(ViewProcess(ViewConfig(source=_source(h), port=0, foxglove_port=None)))
-        time.sleep(0.5)
+        # its status query answered: its subscribers, declared before, are known to the service
+        assert wait_for(lambda: view.state.connected, 10)
         wrong_type = wire.encode(Odometry2D(stamp=1.0, x=0.0, y=0.0, theta=0.0))
         for key, payload in ((keys.pose("evil"), b"\x00garbage"), (keys.pose("evil"), wrong_type),
                              (keys.pose("evil"), bytes(100_000)), (keys.tf("evil"), b"ZL\x01"),
@@ -313,10 +314,14 @@ def test_garbage_on_the_keys_the_view_follows_is_counted_and_ignored():
             h.service.session.put(key, payload)
         _drive(h, "r1", 0, 3)
         h.idle(r1=6)
-        # the oversized pose at once; of the three undecodable poses only the newest is ever
-        # decoded (the older ones were coalesced away unread); the tf and the revision
-        assert wait_for(lambda: view.state.bad_by_kind == {"pose": 2, "tf": 1, "revision": 1}, 10), \
-            view.state.bad_by_kind
+        # the oversized pose at once; of the three undecodable poses those a frame found (the
+        # newest at least; older ones coalesced away unread are never decoded); the tf, the revision
+        def counted():
+            bad = dict(view.state.bad_by_kind)
+            return set(bad) == {"pose", "tf", "revision"} and 2 <= bad["pose"] <= 4 and bad["tf"] == 1 \
+                and bad["revision"] == 1
+
+        assert wait_for(counted, 10), view.state.bad_by_kind
         assert wait_for(lambda: view.state.robots.get("r1") and view.state.robots["r1"].pose, 10)
         assert view.state.robots.get("evil") is None or view.state.robots["evil"].pose is None
         import urllib.request

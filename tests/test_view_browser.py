@@ -126,7 +126,8 @@ def test_behind_access_rules_an_operator_sees_the_robot_and_another_robot_sees_n
         ops = stack.enter_context(ViewProcess(_view_config(endpoint, user="ops", password_file=tmp_path / "ops.pw")))
         other = stack.enter_context(ViewProcess(_view_config(endpoint, user="r2", password_file=tmp_path / "r2.pw")))
         wrong = stack.enter_context(ViewProcess(_view_config(endpoint, user="ops", password_file=tmp_path / "bad.pw")))
-        time.sleep(1.0)  # the sessions are connected and declared
+        # status answered: their subscribers (declared before) are known to the service
+        assert wait_for(lambda: ops.state.connected and other.state.connected, 15)
         for i in range(6):
             x = 0.3 * i
             r1.put(keys.odom("r1"), wire.encode(odom(i, x=x)), congestion_control=BLOCK)
