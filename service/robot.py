@@ -351,8 +351,10 @@ class Robot:
             self.counts["scans_processed"] += 1
             self.last_scan_stamp = msg.stamp
             self.pipeline = counters
-        self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out.processing_ms)
+        # the revision before the ack: a robot (or a test) acting on its ack finds the worker
+        # taking its next message at once, as before revisions existed
         self._publish_revision(msg, counters)
+        self.service._ack(self.name, msg, accepted=True, pose=pose, processing_ms=out.processing_ms)
 
     def _publish_revision(self, msg, counters) -> None:
         """MapRevision when this scan changed the robot's map: a new keyframe or loop closure (a
