@@ -9,7 +9,7 @@ that file and enforces rules generated from it, so that robot ``r`` can only
 * subscribe to and query its own keys: ``zenloc/r/**`` (not ``zenloc/status``, which names
   every robot of the fleet)
 
-an operator (``operators``: ``zenloc status``, dashboards) may subscribe to and query
+an operator (``operators``: ``zenloc status``, ``zenloc view``) may subscribe to and query
 everything under ``zenloc/**`` (the fleet's status, every robot's outputs) but publish
 nothing, and the service account may do anything under ``zenloc/**``. Anything else is denied,
 and zenoh drops a denied message at the router, before it reaches the service: a robot
@@ -155,6 +155,14 @@ def acl_rules(access: AccessControl) -> dict:
         subjects.append({"id": f"robot-{r}", "usernames": [r]})
         policies.append({"rules": [f"{r}-inputs", f"{r}-asks", f"{r}-answers", "robot-sees-declarations"],
                          "subjects": [f"robot-{r}"]})
+    if access.operators:
+        rules += [
+            _rule("operator.asks", ["declare_subscriber", "query"], ["ingress"], [f"{p}/**"]),
+            _rule("operator.answers", ["put", "reply"], ["egress"], [f"{p}/**"]),
+        ]
+        subjects.append({"id": "operator.accounts", "usernames": list(access.operators)})
+        policies.append({"rules": ["operator.asks", "operator.answers", "robot-sees-declarations"],
+                         "subjects": ["operator.accounts"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

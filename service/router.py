@@ -16,6 +16,8 @@ import threading
 from pathlib import Path
 from typing import Optional
 
+from proto.errors import BadInput
+
 from client.access import DEFAULT_OPERATORS, AccessControl
 from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
 
@@ -31,6 +33,8 @@ def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Pat
     """Router settings; with ``users_file`` every session must log in and robots are confined
     (``operators``: the accounts that read the fleet's status; default: ``operator`` if the
     file has it); ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
+    if operators and users_file is None:
+        raise BadInput("--operator needs --users (an operator is an account)")
     access = AccessControl.from_users(users_file, service_user, operators or DEFAULT_OPERATORS) \
         if users_file is not None else None
     return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
@@ -47,8 +51,8 @@ def run_router(settings: ZenohSettings, stop: threading.Event,
                         ", ".join(settings.listen))
         else:
             log.info("router on %s: service account %r, %d robot accounts (%s), each confined to "
-                     "zenloc/<robot>/", ", ".join(settings.listen), access.service_user, len(access.robots),
-                     ", ".join(access.robots) or "none")
+                     "zenloc/<robot>/; read-only operators: %s", ", ".join(settings.listen), access.service_user,
+                     len(access.robots), ", ".join(access.robots) or "none", ", ".join(access.operators) or "none")
         if ready is not None:
             ready.set()
         stop.wait()

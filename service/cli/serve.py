@@ -87,6 +87,8 @@ def serve(
             z["max_input_rate"] = max_rate
         if lease is not None or (fleet and z.get("lease_ms") is None):
             z["lease_ms"] = int(1000 * (lease if lease is not None else 2.0))
+        if operator and users is None:
+            raise BadInput("--operator needs --users (an operator is an account)")
         if users is not None:
             from client.access import DEFAULT_OPERATORS, AccessControl  # noqa: PLC0415
 
