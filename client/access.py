@@ -67,20 +67,29 @@ class AccessControl(BaseModel):
 
     @model_validator(mode="after")
     def _roles_apart(self) -> "AccessControl":
-        both = set(self.robots) & set(self.operators)
-        if both or self.service_user in self.operators:
-            raise ValueError(f"an account has one role: {sorted(both) or [self.service_user]} twice")
+        both = sorted(set(self.robots) & set(self.operators) | ({self.service_user} & set(self.operators)))
+        if both:
+            raise ValueError(f"accounts with two roles (an account has one role): {both}")
         return self
 
     @classmethod
     def from_users(cls, users_file: Path, service_user: str = "zenloc",
-                   operators: tuple[str, ...] | list[str] = DEFAULT_OPERATORS) -> "AccessControl":
-        """Every account in ``users_file`` but the service's and the operators' (those of
-        ``operators`` it has) is a robot of the same name."""
+                   operators: tuple[str, ...] | list[str] | None = None) -> "AccessControl":
+        """Every account in ``users_file`` but the service's and the operators' is a robot of the
+        same name. ``operators`` named must be in the file (and not the service's account);
+        ``None``: those of DEFAULT_OPERATORS the file has."""
         users = read_users(users_file)
         if service_user not in users:
             raise BadInput(f"the service account {service_user!r} is not in {users_file}")
-        ops = sorted(u for u in users if u in set(operators) and u != service_user)
+        if operators is None:
+            ops = sorted(u for u in users if u in DEFAULT_OPERATORS and u != service_user)
+        else:
+            missing = sorted(set(operators) - set(users))
+            if missing:
+                raise BadInput(f"operator account(s) {missing} not in {users_file}")
+            if service_user in operators:
+                raise BadInput(f"the service account {service_user!r} cannot also be an operator")
+            ops = sorted(set(operators))
         return cls(service_user=service_user, operators=ops,
                    robots=sorted(u for u in users if u != service_user and u not in ops))
 

@@ -18,7 +18,7 @@ from typing import Optional
 
 from proto.errors import BadInput
 
-from client.access import DEFAULT_OPERATORS, AccessControl
+from client.access import AccessControl
 from client.session import DEFAULT_SERVE_LISTEN, TlsSettings, ZenohSettings, open_session
 
 __all__ = ["router_settings", "run_router"]
@@ -35,7 +35,7 @@ def router_settings(listen: Optional[list[str]] = None, users_file: Optional[Pat
     file has it); ``max_input_rate`` (Hz) caps what each session may send per input key pattern."""
     if operators and users_file is None:
         raise BadInput("--operator needs --users (an operator is an account)")
-    access = AccessControl.from_users(users_file, service_user, operators or DEFAULT_OPERATORS) \
+    access = AccessControl.from_users(users_file, service_user, operators or None) \
         if users_file is not None else None
     return ZenohSettings(mode="router", listen=listen or DEFAULT_SERVE_LISTEN, users_file=users_file,
                          tls=tls, access=access, config_file=config_file, max_input_rate=max_input_rate)

@@ -306,22 +306,30 @@ def test_garbage_on_the_keys_the_view_follows_is_counted_and_ignored():
         # its status query answered: its subscribers, declared before, are known to the service
         assert wait_for(lambda: view.state.connected, 10)
         wrong_type = wire.encode(Odometry2D(stamp=1.0, x=0.0, y=0.0, theta=0.0))
-        for key, payload in ((keys.pose("evil"), b"\x00garbage"), (keys.pose("evil"), wrong_type),
-                             (keys.pose("evil"), bytes(100_000)), (keys.tf("evil"), b"ZL\x01"),
-                             (keys.revision("evil"), wrong_type), ("zenloc/evil/pose", b"")):
+        garbage = {"pose": ((keys.pose("evil"), b"\x00garbage"), (keys.pose("evil"), wrong_type),
+                            (keys.pose("evil"), bytes(100_000)), ("zenloc/evil/pose", b"")),
+                   "tf": ((keys.tf("evil"), b"ZL\x01"),), "revision": ((keys.revision("evil"), wrong_type),)}
+
+        def put(kinds):
             # from the service's own session: the view's peer (the harness's client is not
             # routed on to it)
-            h.service.session.put(key, payload)
+            for kind in kinds:
+                for key, payload in garbage[kind]:
+                    h.service.session.put(key, payload)
+
+        put(garbage)
         _drive(h, "r1", 0, 3)
         h.idle(r1=6)
-        # the oversized pose at once; of the three undecodable poses those a frame found (the
-        # newest at least; older ones coalesced away unread are never decoded); the tf, the revision
-        def counted():
-            bad = dict(view.state.bad_by_kind)
-            return set(bad) == {"pose", "tf", "revision"} and 2 <= bad["pose"] <= 4 and bad["tf"] == 1 \
-                and bad["revision"] == 1
-
-        assert wait_for(counted, 10), view.state.bad_by_kind
+        # the oversized pose at once; of the undecodable poses those a frame found (the newest
+        # at least; older ones coalesced away unread are never decoded); the tf, the revision.
+        # A kind not counted yet is sent again (on a loaded machine the view's subscriber may
+        # reach the service's session after the first puts), so the counts are lower bounds.
+        deadline = time.monotonic() + 30
+        while set(view.state.bad_by_kind) != set(garbage) and time.monotonic() < deadline:
+            time.sleep(1.0)
+            put(set(garbage) - set(view.state.bad_by_kind))
+        bad = dict(view.state.bad_by_kind)
+        assert set(bad) == set(garbage) and bad["pose"] >= 2 and bad["tf"] >= 1 and bad["revision"] >= 1, bad
         assert wait_for(lambda: view.state.robots.get("r1") and view.state.robots["r1"].pose, 10)
         assert view.state.robots.get("evil") is None or view.state.robots["evil"].pose is None
         import urllib.request

@@ -126,8 +126,11 @@ def test_behind_access_rules_an_operator_sees_the_robot_and_another_robot_sees_n
         ops = stack.enter_context(ViewProcess(_view_config(endpoint, user="ops", password_file=tmp_path / "ops.pw")))
         other = stack.enter_context(ViewProcess(_view_config(endpoint, user="r2", password_file=tmp_path / "r2.pw")))
         wrong = stack.enter_context(ViewProcess(_view_config(endpoint, user="ops", password_file=tmp_path / "bad.pw")))
-        # status answered: their subscribers (declared before) are known to the service
-        assert wait_for(lambda: ops.state.connected and other.state.connected, 15)
+        # the operator's status query answered: its subscribers (declared before) are known to the
+        # service; a robot account may not read the fleet's status, so r2's view never is
+        # "connected": give its subscribers (declared at the same time) a moment more
+        assert wait_for(lambda: ops.state.connected, 15)
+        time.sleep(1.0)
         for i in range(6):
             x = 0.3 * i
             r1.put(keys.odom("r1"), wire.encode(odom(i, x=x)), congestion_control=BLOCK)
@@ -145,3 +148,4 @@ def test_behind_access_rules_an_operator_sees_the_robot_and_another_robot_sees_n
             time.sleep(1.0)
             assert drawn_poses(chrome) == {}, who
         assert not wrong.state.connected  # no service answered the wrong login at all
+        assert not other.state.connected  # nor robot r2's query for the fleet's status

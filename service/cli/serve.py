@@ -90,10 +90,10 @@ def serve(
         if operator and users is None:
             raise BadInput("--operator needs --users (an operator is an account)")
         if users is not None:
-            from client.access import DEFAULT_OPERATORS, AccessControl  # noqa: PLC0415
+            from client.access import AccessControl  # noqa: PLC0415
 
             z["users_file"] = str(users)
-            z["access"] = AccessControl.from_users(users, service_user, operator or DEFAULT_OPERATORS).model_dump()
+            z["access"] = AccessControl.from_users(users, service_user, operator or None).model_dump()
         updates = {"zenoh": z}
         if max_queue is not None:
             updates["max_queue"] = max_queue
