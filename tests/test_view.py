@@ -324,10 +324,14 @@ def test_garbage_on_the_keys_the_view_follows_is_counted_and_ignored():
         # at least; older ones coalesced away unread are never decoded); the tf, the revision.
         # A kind not counted yet is sent again (on a loaded machine the view's subscriber may
         # reach the service's session after the first puts), so the counts are lower bounds.
+        def missing() -> set:
+            bad = dict(view.state.bad_by_kind)
+            return (set(garbage) - set(bad)) | ({"pose"} if bad.get("pose", 0) < 2 else set())
+
         deadline = time.monotonic() + 30
-        while set(view.state.bad_by_kind) != set(garbage) and time.monotonic() < deadline:
+        while missing() and time.monotonic() < deadline:
             time.sleep(1.0)
-            put(set(garbage) - set(view.state.bad_by_kind))
+            put(missing())
         bad = dict(view.state.bad_by_kind)
         assert set(bad) == set(garbage) and bad["pose"] >= 2 and bad["tf"] >= 1 and bad["revision"] >= 1, bad
         assert wait_for(lambda: view.state.robots.get("r1") and view.state.robots["r1"].pose, 10)
