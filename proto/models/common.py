@@ -364,14 +364,19 @@ def _codes(v: Any, info: ValidationInfo) -> np.ndarray:
     return a
 
 
-def _points2(v: Any, info: ValidationInfo) -> np.ndarray:
-    a = _coerce(v, np.dtype(np.float64), "points", info)
+def _rows(v: Any, info: ValidationInfo, what: str, width: int, limit: int, shape: str = "") -> np.ndarray:
+    """A finite float64 array of shape (K, width), K <= limit."""
+    a = _coerce(v, np.dtype(np.float64), what, info)
     if a.size == 0:
-        a = a.reshape(0, 2)
-    if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] > MAX_PATH:
-        raise ValueError(f"points must have shape (K, 2), K <= {MAX_PATH}, got {a.shape}")
-    _require_finite(a, "points")
+        a = a.reshape(0, width)
+    if a.ndim != 2 or a.shape[1] != width or a.shape[0] > limit:
+        raise ValueError(f"{what} must have shape (K, {width}){shape}, K <= {limit}, got {a.shape}")
+    _require_finite(a, what)
     return a
+
+
+def _points2(v: Any, info: ValidationInfo) -> np.ndarray:
+    return _rows(v, info, "points", 2, MAX_PATH)
 
 
 Image = _array_type(_image, _NUMS)
@@ -380,13 +385,7 @@ Points2 = _array_type(_points2, {"type": "array", "items": _NUMS})
 
 
 def _segments2(v: Any, info: ValidationInfo) -> np.ndarray:
-    a = _coerce(v, np.dtype(np.float64), "segments", info)
-    if a.size == 0:
-        a = a.reshape(0, 4)
-    if a.ndim != 2 or a.shape[1] != 4 or a.shape[0] > MAX_TRAJECTORY:
-        raise ValueError(f"segments must have shape (K, 4) [x0, y0, x1, y1], K <= {MAX_TRAJECTORY}, got {a.shape}")
-    _require_finite(a, "segments")
-    return a
+    return _rows(v, info, "segments", 4, MAX_TRAJECTORY, " [x0, y0, x1, y1]")
 
 
 Segments2 = _array_type(_segments2, {"type": "array", "items": _NUMS})

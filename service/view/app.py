@@ -73,7 +73,28 @@ def _state(config) -> ViewState:
     return ViewState(trail=s.trail, trail_step=s.trail_step, max_robots=s.max_robots)
 
 
-class ViewProcess:
+class _Started:
+    """A context manager over start() / close(): a start that fails half way is closed."""
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class ViewProcess(_Started):
     """``zenloc view``: the page on ``url``, Foxglove on ``foxglove_port`` (None: off)."""
 
     def __init__(self, config: ViewConfig, session=None):
@@ -92,17 +113,6 @@ class ViewProcess:
     @property
     def foxglove_port(self) -> Optional[int]:
         return None if self.foxglove_server is None else self.foxglove_server.port
-
-    def __enter__(self) -> "ViewProcess":
-        try:
-            self.start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def start(self) -> None:
         from service.view.web import WebServer  # noqa: PLC0415
@@ -140,7 +150,7 @@ class ViewProcess:
                 log.debug("view: close step failed", exc_info=True)
 
 
-class Recorder:
+class Recorder(_Started):
     """``zenloc record OUT.mcap``: the Foxglove channels (the same as the view's) into an MCAP
     file; ``counts`` the messages written per topic."""
 
@@ -156,17 +166,6 @@ class Recorder:
     @property
     def counts(self) -> dict[str, int]:
         return dict(self.channels.counts) if self.channels is not None else {}
-
-    def __enter__(self) -> "Recorder":
-        try:
-            self.start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def start(self) -> None:
         import foxglove  # noqa: PLC0415
