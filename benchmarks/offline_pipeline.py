@@ -52,9 +52,9 @@ print(f"  place recognition: {rep.get('places', 0)} hypotheses, {rep.get('place_
       f"({rep.get('place_beyond', 0)} beyond the gate; {rep.get('place_unconfirmed', 0)} beyond it left unconfirmed), "
       f"{rep.get('place_accepted', 0)} matched")
 print("  verification time by kind (s): " + ", ".join(f"{k} {v / 1e3:.1f}" for k, v in getattr(book, "verify_ms", {}).items()))
-for name in ("place", "loop", "backend"):
+for name, per in (("neighbour", "keyframe"), ("place", "keyframe"), ("loop", "search"), ("backend", "keyframe")):
     ms = np.asarray(getattr(book, f"{name}_ms", []) or [0.0])
-    print(f"  {name} ms per keyframe: median {np.median(ms):.2f}, p99 {np.percentile(ms, 99):.2f}, "
+    print(f"  {name} ms per {per}: n {len(getattr(book, f'{name}_ms', []))}, median {np.median(ms):.2f}, p99 {np.percentile(ms, 99):.2f}, "
           f"total {ms.sum() / 1e3:.1f} s")
 if args.reference:
     from evaluation.drift import loop_truth  # noqa: E402

@@ -65,13 +65,30 @@ class Reference:
     normals: np.ndarray
     weights: np.ndarray
     tree: cKDTree
+    packed: np.ndarray        # (N, 5): x, y, normal x, normal y, weight (one gather per iteration)
 
     @classmethod
     def build(cls, points, normals, weights) -> "Reference":
-        return cls(points, normals, weights, cKDTree(points))
+        points = np.ascontiguousarray(points, float)
+        packed = np.column_stack([points, normals, weights])
+        return cls(points, normals, weights, cKDTree(points), packed)
 
     def __len__(self) -> int:
         return len(self.points)
+
+
+def _solve3(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """H^-1 g for a symmetric 3x3 H (cofactors: the matcher solves one per iteration, and
+    np.linalg.solve's overhead was 10 % of a match); LinAlgError when H is singular."""
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 1], H[1, 2], H[2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    if not np.isfinite(det) or abs(det) <= 1e-300:
+        raise np.linalg.LinAlgError("singular normal matrix")
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    g0, g1, g2 = g[0], g[1], g[2]
+    return np.array([A * g0 + B * g1 + C * g2, B * g0 + D * g1 + E * g2, C * g0 + E * g1 + F * g2]) / det
 
 
 class PointToLineICP:
@@ -82,6 +99,8 @@ class PointToLineICP:
         self.normal_neighbours = normal_neighbours
         self.normal_radius = normal_radius
         self._last_roughness: tuple[np.ndarray, float] | None = None
+        cfg = self.config
+        self._levels = [float(x) for x in np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels)]
 
     def describe(self, points: np.ndarray) -> ScanPoints:
         return make_scan_points(points, self.normal_neighbours, self.normal_radius)
@@ -103,13 +122,13 @@ class PointToLineICP:
         start = pose.copy()
         prior_info = None if prior_covariance is None else np.linalg.inv(np.asarray(prior_covariance, float))
         n = len(points)
-        pw = np.ones(n) if point_weights is None else np.asarray(point_weights, float)
+        pw = None if point_weights is None else np.asarray(point_weights, float)
         converged = False
         it = 0
         rough = self.roughness(points) if cfg.noise.needs_roughness else None
         # Coarse-to-fine gates: iterate at a gate until the update is small, then
         # tighten; a good guess needs a few iterations per level, not a fixed count.
-        levels = list(np.geomspace(cfg.max_correspondence, cfg.min_correspondence, cfg.gate_levels))
+        levels = self._levels
         level = 0
         prev = None
         while it < cfg.max_iterations:
@@ -129,7 +148,7 @@ class PointToLineICP:
                 H = H / info + prior_info
                 g = g / info + prior_info @ off
             try:
-                delta = -np.linalg.solve(H + _TINY, g)
+                delta = -_solve3(H + _TINY, g)
             except np.linalg.LinAlgError:
                 break
             scale = 1.0 if level == len(levels) - 1 else 10.0
@@ -190,26 +209,26 @@ class PointToLineICP:
         return value
 
     def _linearize(self, ref: Reference, points, pose, gate, pw):
-        # (the hot loop of every match: arrays filled in place rather than stacked, same values)
+        # (the hot loop of every match: one gather of the packed reference, few array calls)
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        px = c * points[:, 0] - s * points[:, 1]
-        py = s * points[:, 0] + c * points[:, 1]
-        q = np.empty((len(px), 2))
-        np.add(px, pose[0], out=q[:, 0])
-        np.add(py, pose[1], out=q[:, 1])
+        rot = points @ np.array([[c, s], [-s, c]])            # the points rotated (rows)
+        q = rot + pose[:2]
         dist, idx = ref.tree.query(q, k=1, distance_upper_bound=gate)
-        ok = np.isfinite(dist)
+        ok = dist < np.inf
         idx = idx[ok]
         self._last_idx = idx
-        nrm = ref.normals[idx]
-        d = q[ok] - ref.points[idx]
-        r = nrm[:, 0] * d[:, 0] + nrm[:, 1] * d[:, 1]
+        g = ref.packed[idx]
+        rot = rot[ok]
+        nx, ny = g[:, 2], g[:, 3]
+        r = nx * (q[ok, 0] - g[:, 0]) + ny * (q[ok, 1] - g[:, 1])
         J = np.empty((len(idx), 3))
-        J[:, :2] = nrm
-        J[:, 2] = -nrm[:, 0] * py[ok] + nrm[:, 1] * px[ok]
-        a = np.abs(r)
-        huber = np.where(a <= self.config.huber, 1.0, self.config.huber / np.maximum(a, 1e-12))
-        w = huber * ref.weights[idx] * pw[ok]
+        J[:, 0] = nx
+        J[:, 1] = ny
+        J[:, 2] = ny * rot[:, 0] - nx * rot[:, 1]
+        w = np.minimum(1.0, self.config.huber / np.maximum(np.abs(r), 1e-12))
+        w *= g[:, 4]
+        if pw is not None:
+            w *= pw[ok]
         return J, r, w, ok
 
 

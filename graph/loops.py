@@ -172,8 +172,8 @@ class LoopBook:
     queued: list = field(default_factory=list)         # accepted loops waiting for the next batched update
     removed: int = 0             # loop factors the periodic TLS check took out
     neighbour_ms: list = field(default_factory=list)   # per keyframe: neighbour matching
-    loop_ms: list = field(default_factory=list)        # per keyframe: loop search + verification
-    place_ms: list = field(default_factory=list)       # per keyframe: place descriptor + retrieval
+    loop_ms: list = field(default_factory=list)        # per search done: loop search + verification (+ place query)
+    place_ms: list = field(default_factory=list)       # per keyframe: place descriptor
     verify_ms: dict = field(default_factory=lambda: {"near": 0.0, "wide": 0.0, "place": 0.0})  # totals by kind
     backend_ms: list = field(default_factory=list)     # per keyframe: iSAM2 updates + estimate
     backend_cpu_ms: list = field(default_factory=list)  # the same in CPU time (a loaded machine's wall clock is not)

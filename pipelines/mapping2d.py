@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -33,7 +34,7 @@ from pipelines.records import KeyframeRow, ScanBatch, ScanRow, StoredMap, map_oc
 from proto.errors import GraphFailed, NotReady, ZenlocError
 from proto.factors import RelativePoseFactor
 from proto.models import LaserScan2D
-from proto.se2 import adjoint, between, compose, inverse
+from proto.se2 import between, compose
 
 __all__ = ["PipelineConfig", "LaserMapping"]
 
@@ -63,7 +64,21 @@ class PipelineConfig(BaseModel):
     # 0.0188 ± 0.0438 m with 4 each side, 0.0145 ± 0.0123 m with 8; FR079 unchanged).
     loop_submap_half: int = Field(8, ge=0, description="keyframes each side of a loop candidate in its submap")
     loop_every: int = Field(1, ge=1, description="search loops at every n-th keyframe")
+    # A keyframe whose search just closed a loop has its place in the map fixed: the next one
+    # (a chain link away, 0.25 m or 0.17 rad) learns little more from a search of its own, which
+    # costs as much as the rest of its scan's processing. While no loop is found, every keyframe
+    # searches (a return to a known place is caught at its first keyframe). Full logs, offline:
+    # Intel 0.0141 m with 0 or 1; FR079 0.0299 m with 0 or 1 (docs/benchmarks.md).
+    loop_rest: int = Field(1, ge=0, description="keyframes without a search after one that closed a loop")
     loop_batch: int = Field(5, ge=1, description="loops found go into the graph every n-th keyframe")
+    # The loop search can run off the scan path (``LaserMapping.background``, set by a service
+    # worker): a keyframe's scan is then answered once its chain link (and the Lu-Milios links)
+    # are in the graph, and its search waits in a queue the worker works off when no message
+    # waits (run_deferred). Its loops join the graph with the next batch, as they do otherwise.
+    # When the searches fall more than loop_lag keyframes behind, the scan that makes the next
+    # keyframe does the oldest on its own path: the queue never grows without bound. Without
+    # ``background`` (offline drivers, tests) each search runs right after its keyframe's update.
+    loop_lag: int = Field(8, ge=0, description="keyframes the loop search may fall behind in the background")
     anchor_sigma: tuple[float, float, float] = Field((0.01, 0.01, 0.005), description="keyframe noise in the fuser's corrections")
 
 
@@ -103,6 +118,13 @@ class LaserMapping(OdometryFusion):
         self._init_fusion(self.config.fuser)
         self.keyframes: list[_KeyframeRecord] = []
         self._anchor_cov = np.zeros((3, 3))
+        self._loop_row = -(1 << 30)    # keyframe row whose search last closed a loop (loop_rest)
+        #: keyframes whose loop search is still to do: (row, stamp, place descriptor or None)
+        self._deferred: deque = deque()
+        self.failed_searches = 0       # deferred searches that raised (rolled back, logged)
+        #: True: loop searches wait for run_deferred (up to loop_lag keyframes); False: each runs
+        #: in the scan that made its keyframe, right after the keyframe's graph update
+        self.background = False
         self.scans_processed = 0
         self._written = _Written()
         self.failed_scans = 0          # scans refused because a step failed (rolled back)
@@ -146,12 +168,13 @@ class LaserMapping(OdometryFusion):
     def _checkpoint(self) -> tuple:
         return (self.frontend.checkpoint(), self.graph.checkpoint(), self.loops.checkpoint(),
                 len(self.keyframes), self.neighbours.tried, self.neighbours.accepted, self._anchor_cov,
-                self._global_cov, self._last_scan_stamp, self.scans_processed, self.fuser.state())
+                self._global_cov, self._last_scan_stamp, self.scans_processed, self.fuser.state(), self._loop_row, tuple(self._deferred))
 
     def _rollback(self, mark: tuple) -> bool:
         """Back to ``mark``; True if the graph had to be rebuilt."""
         fe, graph, loops, n_kf, self.neighbours.tried, self.neighbours.accepted, self._anchor_cov, \
-            self._global_cov, self._last_scan_stamp, self.scans_processed, fuser = mark
+            self._global_cov, self._last_scan_stamp, self.scans_processed, fuser, self._loop_row, deferred = mark
+        self._deferred = deque(deferred)
         self.fuser.set_state(fuser)
         self.frontend.rollback(fe)
         self.loops.rollback(loops)
@@ -166,14 +189,18 @@ class LaserMapping(OdometryFusion):
         self._last_scan_stamp = stamp
         accepted = rejected = 0
         if result.new_keyframe is not None:
-            accepted, rejected = self._insert_keyframe(result, odom_pose, stamp)
+            self._insert_keyframe(result, odom_pose, stamp)
+            lag = self.config.loop_lag if self.background else 0
+            while len(self._deferred) > lag:
+                a, r = self._search(self._deferred.popleft())
+                accepted, rejected = accepted + a, rejected + r
         self.graph.add_scan(stamp, result.anchor, result.relative)
         pose, world_cov = self._place(self.graph.pose(result.anchor), self._anchor_cov, result, odom_pose, stamp)
         self.scans_processed += 1
         return Outcome(stamp, pose, world_cov, result.new_keyframe.key if result.new_keyframe else None,
                        accepted, rejected, result.match is not None, (time.perf_counter() - t0) * 1e3)
 
-    def _insert_keyframe(self, result: FrontendResult, odom_pose, stamp: float) -> tuple[int, int]:
+    def _insert_keyframe(self, result: FrontendResult, odom_pose, stamp: float) -> None:
         book = self.loops.book
         kf = result.new_keyframe
         factors: list[RelativePoseFactor] = []
@@ -187,13 +214,9 @@ class LaserMapping(OdometryFusion):
                                                   odometry_covariance(delta, *self.config.odometry_sigma),
                                                   "odometry", source="odometry"))
             step = float(np.hypot(*result.factor.delta[:2]))
-            # The new keyframe's marginal before the update: its anchor's carried along the link.
-            A = adjoint(inverse(result.factor.delta))
-            cov = A @ self._anchor_cov @ A.T + result.factor.covariance
         else:
             initial = kf.local_pose
             step = 0.0
-            cov = self._anchor_cov
         t0 = time.perf_counter()
         poses = np.vstack([self.graph.poses(fresh=False), initial])   # row len(keyframes): the new one
         if self.config.neighbours.enabled and result.factor is not None:
@@ -208,32 +231,69 @@ class LaserMapping(OdometryFusion):
         t1 = time.perf_counter()
         self.keyframes.append(_KeyframeRecord(kf.key, kf.scan, odom_pose.copy()))
         self.loops.add_keyframe_path(step)
-        accepted = rejected = 0
         n = len(self.keyframes)
-        places = []
+        d = None
         if self.config.place.enabled:
-            # the descriptor, once per keyframe; the places it looks like among the older ones
-            # when the loop closer asks (it is lost)
+            # the descriptor, once per keyframe (its row is the keyframe's); the search asks for
+            # the places it looks like when it runs
             d = self.places.describe(kf.scan.points)
-            if self.loops.wants_places(n - 1):
-                places = self.places.query(d, n - self.loops.config.min_separation)
             self.places.add(d)
-        t1b = time.perf_counter()
-        if n % self.config.loop_every == 0 and result.factor is not None:
-            loops, rejected = self.loops.close(n - 1, poses, cov, self.graph, [r.key for r in self.keyframes],
-                                               self._verifier(n - 1, poses), stamp, places)
-            accepted = len(loops)
-        t2, c2 = time.perf_counter(), time.thread_time()
+        t1b, c2 = time.perf_counter(), time.thread_time()
         factors.extend(self.loops.take_batch(n))
         self.graph.add_keyframe(kf.key, stamp, initial, factors)
         self._anchor_cov = self.loops.after_update(self.graph, kf.key, n)
         t3, c3 = time.perf_counter(), time.thread_time()
+        if n % self.config.loop_every == 0 and result.factor is not None:
+            self._deferred.append((n - 1, stamp, d))
         book.neighbour_ms.append((t1 - t0) * 1e3)
         book.place_ms.append((t1b - t1) * 1e3)
-        book.loop_ms.append((t2 - t1b) * 1e3)
-        book.backend_ms.append((t3 - t2) * 1e3)
+        book.backend_ms.append((t3 - t1b) * 1e3)
         book.backend_cpu_ms.append((c3 - c2) * 1e3)   # the same, in this thread's CPU time
+
+    # -- the loop search, off the scan path ----------------------------------------------------
+    @property
+    def deferred(self) -> int:
+        """Keyframes whose loop search is still to do."""
+        return len(self._deferred)
+
+    def run_deferred(self, limit: int | None = None) -> tuple[int, int]:
+        """Do up to ``limit`` (all: None) waiting loop searches, oldest first; returns the loops
+        (accepted, rejected). A search that raises is undone, logged and dropped: the map is as
+        it was, only that keyframe's loop chance is lost."""
+        accepted = rejected = 0
+        done = 0
+        while self._deferred and (limit is None or done < limit):
+            a, r = self._search(self._deferred.popleft())
+            accepted, rejected, done = accepted + a, rejected + r, done + 1
         return accepted, rejected
+
+    def _search(self, item: tuple) -> tuple[int, int]:
+        """The loop search of keyframe ``row`` against the graph's estimate now."""
+        row, stamp, d = item
+        if row - self._loop_row <= self.config.loop_rest:
+            return 0, 0
+        mark = (self.loops.checkpoint(), self._loop_row)
+        t0 = time.perf_counter()
+        try:
+            n = row + 1
+            poses = self.graph.poses(fresh=False)[:n]
+            cov = self.loops.book.marginals[row]
+            places = []
+            if d is not None and self.loops.wants_places(row):
+                places = self.places.query(d, n - self.loops.config.min_separation)
+            loops, rejected = self.loops.close(row, poses, cov, self.graph, [r.key for r in self.keyframes[:n]],
+                                               self._verifier(row, poses), stamp, places)
+        except Exception as exc:
+            self.loops.rollback(mark[0])
+            self._loop_row = mark[1]
+            self.failed_searches += 1
+            log.error("robot %s: the loop search of keyframe %d failed (%s: %s); it is skipped",
+                      self.name, row, type(exc).__name__, exc)
+            return 0, 0
+        if loops:
+            self._loop_row = row
+        self.loops.book.loop_ms.append((time.perf_counter() - t0) * 1e3)
+        return len(loops), rejected
 
     def _verifier(self, row: int, poses: np.ndarray):
         """The loop closer's verify(j, guess, window, strict, hypothesis): keyframe ``row``'s scan against a submap
