@@ -48,10 +48,11 @@ def main() -> None:
     ap.add_argument("--realtime-seconds", type=float, default=120.0,
                     help="also measure pose-query latency during a real-time replay of the first N s (0: skip)")
     args = ap.parse_args()
-    rows = []
+    rows, stages = [], []
     for log, matcher in [(lg, m) for m in args.matchers for lg in args.logs]:
         r = run(log, *(["--matcher", matcher] if matcher else []))
         z = r["zenloc"]
+        stages.append((log, r))
         ok_t, ok_r = TARGETS[log]
         met = z["trans_mean"] <= ok_t and z["rot_mean_deg"] <= ok_r
         rows.append((
@@ -72,6 +73,14 @@ def main() -> None:
             "scans acked", "Cartographer trans (m)", "Cartographer rot (deg)", "Cartographer wall / data",
             "odometry alone", "accuracy target met")
     print_table(head, rows, args.markdown)
+    for log, r in stages:
+        # Where the wall time goes through the service (the pipeline's stages in detail:
+        # benchmarks/offline_pipeline.py, which prints them per keyframe and per search).
+        if r.get("pipeline_s") is not None:
+            print(f"{log}: pipeline {r['pipeline_s']:.0f} s of {r['wall_s']:.0f} s wall "
+                  f"({100 * r['pipeline_s'] / r['wall_s']:.0f} %), per scan {r['processing_ms']['mean']:.1f} ms mean, "
+                  f"{r['processing_ms']['p99']:.1f} ms p99; transport, validation, store and waiting: "
+                  f"{r['wall_s'] - r['pipeline_s']:.0f} s")
     if args.realtime_seconds > 0 and args.matchers == [None]:
         # The full runs replay as fast as the service keeps up (the stress case); a robot
         # really publishes at the log's pace, which this measures.

@@ -69,9 +69,9 @@ class Reference:
 
     @classmethod
     def build(cls, points, normals, weights) -> "Reference":
-        points = np.ascontiguousarray(points, float)
-        packed = np.column_stack([points, normals, weights])
-        return cls(points, normals, weights, cKDTree(points), packed)
+        packed = np.column_stack([points, normals, weights]).astype(float, copy=False)
+        # points, normals and weights are views of the packed rows (no second copy)
+        return cls(packed[:, :2], packed[:, 2:4], packed[:, 4], cKDTree(packed[:, :2]), packed)
 
     def __len__(self) -> int:
         return len(self.points)

@@ -194,7 +194,9 @@ class NeighbourMatcher:
     def __init__(self, config: NeighbourConfig | None = None):
         self.config = config or NeighbourConfig()
         self.icp = PointToLineICP(self.config.icp)
-        self._references: dict[int, Reference] = {}
+        # KD-trees of the keyframes matched lately (a neighbour is near the robot, so the same
+        # few come back while it stays in one place); bounded, or a long log keeps one per keyframe
+        self._references: OrderedDict[int, Reference] = OrderedDict()
         self.tried = 0
         self.accepted = 0
 
@@ -215,10 +217,16 @@ class NeighbourMatcher:
                     break
         return out
 
+    _KEPT = 128   # references kept (about 20 kB each)
+
     def reference(self, key: int, scan: ScanPoints) -> Reference:
         ref = self._references.get(key)
         if ref is None:
             ref = self._references[key] = Reference.build(scan.points, scan.normals, scan.weights)
+            if len(self._references) > self._KEPT:
+                self._references.popitem(last=False)
+        else:
+            self._references.move_to_end(key)
         return ref
 
     def match(self, key_j: int, scan_j: ScanPoints, key_k: int, scan_k: ScanPoints, guess) -> RelativePoseFactor | None:

@@ -117,6 +117,9 @@ def _figures(result, log_path: Path, seconds: Optional[float]) -> dict:
     if len(result.processing_ms):
         out["processing_ms"] = {"mean": float(result.processing_ms.mean()),
                                 "p99": float(np.percentile(result.processing_ms, 99))}
+        # Where the wall time went: the pipeline's own time per scan (frontend, graph, loop
+        # searches on the scan path), the rest is transport, validation, the store and waiting.
+        out["pipeline_s"] = float(result.processing_ms.sum() / 1e3)
     out["pose_latency_ms"] = _latency_summary(result)
     return out
 
