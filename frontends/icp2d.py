@@ -1,4 +1,4 @@
-"""Point-to-line ICP against a reference of points with normals (scipy KD-tree).
+"""Point-to-line ICP against a reference of points with normals (a k-d tree, frontends/kdtree.py).
 
 Gauss-Newton on (x, y, theta) with a shrinking correspondence distance and
 Huber weights. The covariance comes from the match itself: the Hessian of the
@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial import cKDTree
 
 from frontends.matching import (MatchNoise, MatchResult, failed_match, hessian_covariance, is_degenerate,
                                 scan_roughness, tangent_covariance)
+from frontends.kdtree import KDTree, kdtree
 from frontends.scan2d import ScanPoints, make_scan_points
 from proto.se2 import rotate_vectors, transform_points, wrap
 
@@ -64,14 +64,14 @@ class Reference:
     points: np.ndarray
     normals: np.ndarray
     weights: np.ndarray
-    tree: cKDTree
+    tree: KDTree
     packed: np.ndarray        # (N, 5): x, y, normal x, normal y, weight (one gather per iteration)
 
     @classmethod
     def build(cls, points, normals, weights) -> "Reference":
         packed = np.column_stack([points, normals, weights]).astype(float, copy=False)
         # points, normals and weights are views of the packed rows (no second copy)
-        return cls(packed[:, :2], packed[:, 2:4], packed[:, 4], cKDTree(packed[:, :2]), packed)
+        return cls(packed[:, :2], packed[:, 2:4], packed[:, 4], kdtree(packed[:, :2]), packed)
 
     def __len__(self) -> int:
         return len(self.points)
