@@ -491,9 +491,10 @@ class _Lines:
                 return line
 
 
-def _git_commit() -> str:
+def _git_commit(root: Path = ROOT) -> str:
+    """The checkout's commit, "-dirty" when it has changes not committed."""
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+        return subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root, capture_output=True, text=True,
                               timeout=10).stdout.strip()
     except Exception:  # noqa: BLE001
         return ""
@@ -524,8 +525,10 @@ def _tail(path: Path, n: int = 15) -> str:
 
 def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), generators: int = 1,
         probe_hz: float = 50.0, window: int = 8, grace: float = 10.0, min_free_mb: float = 2000.0,
-        keep_dir: Path | None = None, say=print) -> dict:
-    """One level: a fresh service, ``robots`` robots for ``seconds`` s. The figures as a dict."""
+        serve_root: Path = ROOT, keep_dir: Path | None = None, say=print) -> dict:
+    """One level: a fresh service, ``robots`` robots for ``seconds`` s. The figures as a dict.
+    ``serve_root``: the checkout whose service runs (its cwd and PYTHONPATH); the robots are
+    this checkout's."""
     from client.robot import wait_for_service
     from client.session import ZenohSettings, free_port, open_session
 
@@ -542,6 +545,7 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
         cmd += ["--config", str(conf)]
     cmd += list(serve_args)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    serve_env = dict(env, PYTHONPATH=str(Path(serve_root).resolve()))
     plan = assignments(robots, seconds)
     shares = [plan[g::generators] for g in range(generators)]
     shares = [s for s in shares if s]
@@ -555,7 +559,7 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
     t_setup = time.monotonic()
     try:
         with open(service_log, "w") as slog:
-            service = subprocess.Popen(cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=slog,
+            service = subprocess.Popen(cmd, cwd=serve_root, env=serve_env, stdin=subprocess.DEVNULL, stdout=slog,
                                        stderr=subprocess.STDOUT)
         _wait_listening(service, port, 120.0, service_log)
         with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
@@ -642,7 +646,8 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
         res.update({"aborted": aborted, "serve_cmd": " ".join(cmd[1:]), "generators": len(gens), "window": window,
                     "probe_hz": probe_hz, "grace_s": grace, "loadavg_before": load0, "loadavg_after": load1,
                     "mem_available_mb_before": round(free0), "mem_available_mb_min": round(free_min),
-                    "cores": os.cpu_count(), "date": date.today().isoformat(), "commit": _git_commit()})
+                    "cores": os.cpu_count(), "date": date.today().isoformat(), "commit": _git_commit(),
+                    "serve_root": str(Path(serve_root).resolve()), "serve_commit": _git_commit(Path(serve_root))})
         return res
     finally:
         if prober is not None:
@@ -727,7 +732,8 @@ def _summary(plan, parts, probe, *, seconds, wall, svc_cpu, gen_cpu_proc, own_cp
 
 def print_summary(res: dict) -> None:
     n, held = res["robots"], res["robots_held"]
-    print(f"\n{n} robots x {res['seconds']:g} s in real time ({res['date']}, {res['commit']}; load average "
+    where = res["commit"] if res["serve_commit"] == res["commit"] else f"service {res['serve_root']} at {res['serve_commit']}"
+    print(f"\n{n} robots x {res['seconds']:g} s in real time ({res['date']}, {where}; load average "
           f"{res['loadavg_before'][0]:.1f} before, {res['loadavg_after'][0]:.1f} after): "
           f"{held} of {n} held (every scan acked within {HOLD_S:g} s, none refused)"
           + (f"; ABORTED: {res['aborted']}" if res.get("aborted") else ""))
@@ -778,6 +784,8 @@ def main() -> None:
     ap.add_argument("--levels", type=int, nargs="+", default=list(DEFAULT_LEVELS))
     ap.add_argument("--serve-arg", action="append", default=[], metavar="ARG",
                     help="an argument for `zenloc serve` (repeatable; --serve-arg=--workers --serve-arg=thread)")
+    ap.add_argument("--serve-root", type=Path, default=ROOT, help="run the service of this checkout (default: "
+                    "this one); the robots are always this checkout's")
     ap.add_argument("--generators", type=int, default=1, help="load-generator processes (robots shared out)")
     ap.add_argument("--probe-hz", type=float, default=50.0, help="pose queries per second, all robots together")
     ap.add_argument("--window", type=int, default=8, help="scans a robot may have waiting for their ack")
@@ -786,7 +794,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write every figure as JSON")
     args = ap.parse_args()
     kw = dict(serve_args=tuple(args.serve_arg), generators=args.generators, probe_hz=args.probe_hz,
-              window=args.window, grace=args.grace, min_free_mb=args.min_free_mb)
+              window=args.window, grace=args.grace, min_free_mb=args.min_free_mb, serve_root=args.serve_root)
     say = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     if not args.sweep:
         res = run(args.robots, args.seconds, say=say, **kw)
