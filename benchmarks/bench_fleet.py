@@ -576,7 +576,19 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
                                                  cwd=ROOT, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                                  stderr=glog, text=True))
                 lines.append(_Lines(gens[-1]))
-            warm = [float(ln.expect("READY", 120.0 + 3.0 * robots).split()[1]) for ln in lines]
+            warm = []
+            for ln in lines:  # the warm-up starts every robot's pipeline: watch the memory meanwhile
+                deadline = time.monotonic() + 120.0 + 3.0 * robots
+                while True:
+                    try:
+                        warm.append(float(ln.expect("READY", 1.0).split()[1]))
+                        break
+                    except TimeoutError:
+                        if _mem_available_mb() < min_free_mb:
+                            raise MemoryError(f"{_mem_available_mb():.0f} MB available during the warm-up "
+                                              f"(< --min-free-mb {min_free_mb:g}); {robots} robots not started")
+                        if time.monotonic() > deadline:
+                            raise
             say(f"{robots} robots ready (service up in {service_up_s:.1f} s, warm-up {max(warm):.1f} s); "
                 f"replaying {seconds:g} s each in real time")
             svc_cpu, gen_cpu = CpuMeter(), CpuMeter()
@@ -589,6 +601,7 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
             for p in gens:
                 p.stdin.write(f"GO {t0!r}\n")
                 p.stdin.flush()
+            time.sleep(max(0.0, t0 - time.monotonic()))
             prober = Prober(session, [r["name"] for r in plan], probe_hz).start()
             rss_peak = 0
             free_min = free0
@@ -622,7 +635,7 @@ def run(robots: int, seconds: float, *, serve_args: tuple[str, ...] = (), genera
                             p.stdin.flush()
                     break
                 time.sleep(0.5)
-            wall = time.monotonic() - t0
+            wall = max(time.monotonic() - t0, 1e-3)
             prober.stop()
             tree = _tree(service.pid)
             svc_cpu.sample(tree)
@@ -797,14 +810,22 @@ def main() -> None:
               window=args.window, grace=args.grace, min_free_mb=args.min_free_mb, serve_root=args.serve_root)
     say = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     if not args.sweep:
-        res = run(args.robots, args.seconds, say=say, **kw)
+        try:
+            res = run(args.robots, args.seconds, say=say, **kw)
+        except MemoryError as exc:
+            sys.exit(f"bench_fleet: stopped: {exc}")
         if args.json:
             args.json.write_text(json.dumps(res, indent=1))
         print_summary(res)
         return
     runs, largest = [], 0
     for n in args.levels:
-        res = run(n, args.seconds, say=say, **kw)
+        try:
+            res = run(n, args.seconds, say=say, **kw)
+        except MemoryError as exc:
+            print(f"\n{n} robots: stopped: {exc}")
+            runs.append({"robots": n, "aborted": str(exc)})
+            break
         runs.append(res)
         print_summary(res)
         if args.json:
