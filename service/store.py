@@ -28,14 +28,16 @@ import json
 import os
 import sqlite3
 from pathlib import Path
-from typing import Optional, Protocol
+from typing import TYPE_CHECKING, Optional, Protocol
 
 import numpy as np
 
-from pipelines.records import KeyframeRow, ScanBatch, ScanRow, StoredMap
 from proto.factors import RelativePoseFactor
 
 from proto.errors import DataError, ServiceUnavailable
+
+if TYPE_CHECKING:  # imported where a map is built (build_map): pipelines.records pulls scipy in
+    from pipelines.records import ScanBatch, StoredMap
 
 FORMAT = "zenloc-map"
 FORMAT_VERSION = 1
@@ -288,6 +290,8 @@ def _factor_row(f: RelativePoseFactor) -> tuple:
 
 def build_map(robot: str, where: str, keyframes, factors, queued, scans, meta) -> StoredMap:
     """A StoredMap from a store's rows (either backend: the same columns, in order), checked."""
+    from pipelines.records import KeyframeRow, ScanRow, StoredMap  # noqa: PLC0415 (where the pipeline runs)
+
     kfs = [KeyframeRow(int(k), t, _array(p, 3), _array(lp, 3), _array(o, 3), _array(pts, (-1, 2)))
            for k, t, p, lp, o, pts in keyframes]
     rows = list(factors)
@@ -344,6 +348,18 @@ def stored_robots(target: Path | str) -> list[str]:
     if not d.is_dir():
         return []
     return sorted(p.name[: -len(SUFFIX)] for p in d.glob(f"*{SUFFIX}") if p.is_file())
+
+
+def map_keyframes(path: Path | str) -> tuple[str, int]:
+    """(robot, keyframes) of a saved map, checked as read_map checks it but not loaded (the
+    service checks ``--map`` at start without the pipeline's modules)."""
+    store = SQLiteStore(path, robot="", create=False)
+    try:
+        return store.robot, int(store.db.execute("SELECT count(*) FROM keyframes").fetchone()[0])
+    except sqlite3.DatabaseError as exc:
+        raise DataError(f"{path} is not a zenloc map store: {exc}") from None
+    finally:
+        store.close()
 
 
 def read_map(path: Path | str) -> StoredMap:

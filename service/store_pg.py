@@ -26,14 +26,16 @@ import os
 import socket
 import threading
 import time
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import psycopg
 
 from client.session import read_password_file
-from pipelines.records import ScanBatch, StoredMap
 from proto.errors import DataError, ServiceUnavailable, ZenlocError
 from service.store import batch_rows, build_map, describe
+
+if TYPE_CHECKING:
+    from pipelines.records import ScanBatch, StoredMap
 
 __all__ = ["MIGRATIONS", "SCHEMA_VERSION", "PostgresStore", "FenceRejected", "pg_stored_robots", "fence_audit",
            "default_holder"]
