@@ -10,10 +10,11 @@ it publishes and the snapshots its queries are answered from.
         └─► zenloc/<robot>/errors  ErrorReply per refused input (ZenlocService._refuse)
     snapshots: the latest pose and tf (encoded, ready to reply), the fused pose history (for
     ``pose?stamp=``): read by the query handlers without waiting for the worker
-    supervision: a pipeline process that died (a crash, the OOM killer, kill -9) is replaced
-    at once by another (``supervise``, on the worker: before each message, when a call fails,
-    and when the service's supervisor thread sees it), restored from the store; the message
-    it died under is tried once more (a scan the store already holds is acked, not redone)
+    supervision: a robot whose pipeline process died (a crash, the OOM killer, kill -9: every
+    robot pinned to that pool worker at once) gets a new handle at once, on a live or restarted
+    worker (``supervise``, on the robot's thread: before each message, when a call fails, and
+    when the service's supervisor thread sees it), restored from the store; the message it
+    died under is tried once more (a scan the store already holds is acked, not redone)
 """
 
 from __future__ import annotations
@@ -325,25 +326,27 @@ class Robot:
         return alive is not None and getattr(self.backend, "assigned", True) and not alive()
 
     def supervise(self) -> bool:
-        """On the worker: if the robot's pipeline process died, start another in its place (a
-        durable robot's is restored from the store as it starts, and its counters are taken
-        over); True if it did."""
+        """On the robot's thread: if its pipeline process died (or its pipeline could not be
+        made), give it a new one on a live pool worker (a durable robot's is restored from the
+        store there, and its counters are taken over); True if it did."""
         self.restart_requested = False
         if not self.backend_dead() or self.stopping:
             return False
-        return self._replace_backend(f"its pipeline process died (exit code {self.backend.proc.poll()})")
+        return self._replace_backend(self.backend.why_dead())
 
     def _replace_backend(self, why: str) -> bool:
         old = self.backend
         service = self.service
+        if not service._running:
+            return False
+        try:  # first: on a live worker the old handle still holds the robot's store lock
+            old.close(0.5)
+        except Exception:
+            log.debug("closing the old backend failed", exc_info=True)
         with service._lock:
             if not service._running:
                 return False
             self.backend = service._backend(self.name)
-        try:
-            old.close(0.5)
-        except Exception:
-            log.debug("closing the old backend failed", exc_info=True)
         with self.cond:
             self.counts["worker_restarts"] += 1
             n = self.counts["worker_restarts"]

@@ -5,8 +5,9 @@
               robot's bytes are queued as they came; a new robot's first message is decoded
               here (only a valid message makes a robot)
     service/robot.py    per robot: bounded queue ─► worker thread (decode, validate, order
-                        checks) ─► its pipeline (service/workers.py: a child process of its
-                        own, or a thread) ─► pose, tf, ack and error publishing
+                        checks) ─► its pipeline (service/workers.py: on one of a pool of
+                        worker processes the robots share, or a thread) ─► pose, tf, ack
+                        and error publishing
     service/queries.py  the queryables: pose and tf from snapshots (never waiting on a worker),
                         trajectory, map, relocalize, explore, plan on the robot's worker,
                         robot and service status
@@ -32,14 +33,12 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from client.session import DEFAULT_SERVE_LISTEN, ZenohSettings, make_config
-from pipelines.localization2d import LocalizationConfig
-from pipelines.mapping2d import PipelineConfig
 from proto import keys, wire
 from proto.errors import (Backpressure, BadInput, DataError, InvalidKey, MessageTooLarge, ProtoError,
                           ServiceUnavailable, UnknownRobot, ZenlocError)
@@ -49,8 +48,12 @@ from proto.registry import ODOMETRY_TYPES, SCAN_TYPES
 from service.queries import QueryHandlers
 from service.robot import Robot
 from service.fleet import Fleet, default_host_id
-from service.store import is_url, read_map, stored_robots
-from service.workers import Factory, PipelineSettings, ProcessBackend, RobotHost
+from service.store import is_url, map_keyframes, stored_robots
+from service.workers import Factory, PipelineSettings, WorkerPool, pool_size
+
+if TYPE_CHECKING:  # the config models' modules import the pipelines (gtsam, scipy): not in this process
+    from pipelines.localization2d import LocalizationConfig
+    from pipelines.mapping2d import PipelineConfig
 
 __all__ = ["VERSION", "ServiceConfig", "ZenlocService", "main"]
 
@@ -78,7 +81,9 @@ class ServiceConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     zenoh: ZenohSettings = ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
-    pipeline: PipelineConfig = PipelineConfig()
+    pipeline: dict[str, Any] = Field(
+        default_factory=dict, description="the 2D mapping pipeline's config (pipelines.mapping2d.PipelineConfig, "
+                                          "as JSON): checked by the pipeline workers as the service starts")
     max_queue: int = Field(DEFAULT_MAX_QUEUE, ge=1, description="messages queued per robot before backpressure")
     max_robots: int = Field(DEFAULT_MAX_ROBOTS, ge=1)
     max_input_bytes: int = Field(DEFAULT_MAX_INPUT_BYTES, ge=1024)
@@ -100,7 +105,9 @@ class ServiceConfig(BaseModel):
                                                    "hosts); written before each scan is acked, resumed on start")
     map: Optional[str] = Field(None, description="a saved map (zenloc map save): every robot localizes on it, "
                                                  "frozen, instead of mapping")
-    localization: LocalizationConfig = LocalizationConfig()
+    localization: dict[str, Any] = Field(
+        default_factory=dict, description="localization on a saved map (pipelines.localization2d."
+                                          "LocalizationConfig, as JSON): checked as the pipeline is")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -171,38 +178,47 @@ class ZenlocService:
 
     ``session``: use an already open session (not closed here); otherwise one is
     opened from ``settings`` on start() and closed on stop().
-    ``workers``: "process" (default) runs each robot's pipeline in a child process, so the
-    GIL-bound matcher never delays queries or other robots; "thread" keeps it in this process.
+    ``workers``: "process" (default) runs the robots' pipelines in a pool of worker processes
+    they share (service/workers.py), so the GIL-bound matcher never delays queries, and this
+    process imports no pipeline; "thread" keeps each in this process (tests).
+    ``pool``: the number of worker processes (default: one per core); each robot is pinned to
+    the least-loaded live one.
+    ``pipeline_config``, ``localization_config``: the models, or their JSON (dicts, checked by
+    the first worker as the service starts: a bad one fails start() with BadInput).
     ``pipeline_factory(name)``: every robot gets this pipeline at once, whatever its sensor
     (tests inject slow ones); with process workers it must be picklable (a module-level
     function or class). Without it a robot's first scan picks its pipeline
     (service/workers.py: PipelineSettings).
-    ``prewarm``: with process workers, keep ``spares`` idle worker processes ready (one needs
-    ~1.5 s of imports), so a new robot starts at once (a fleet host that takes over a failed
-    host's robots wants several).
+    ``prewarm``: start every worker of the pool with the service (one needs ~1.5 s of
+    imports), so a new robot starts at once; otherwise one, and the others as robots come.
+    ``spares``: ignored (the pool replaced the idle per-robot processes it counted).
     ``drain_on_stop``: process what is queued before stopping instead of discarding it.
     """
 
-    def __init__(self, settings: ZenohSettings | None = None, pipeline_config: PipelineConfig | None = None, *,
+    def __init__(self, settings: ZenohSettings | None = None, pipeline_config: PipelineConfig | dict | None = None,
+                 *,
                  max_queue: int = DEFAULT_MAX_QUEUE, max_robots: int = DEFAULT_MAX_ROBOTS,
                  max_input_bytes: int = DEFAULT_MAX_INPUT_BYTES, max_stamp_jump: float = DEFAULT_MAX_STAMP_JUMP,
                  session: zenoh.Session | None = None,
                  pipeline_factory: Callable[[str], object] | None = None,
                  workers: str = "process", prewarm: bool = True, drain_on_stop: bool = False,
                  stop_timeout: float = 10.0, data_dir: str | None = None, map_file: str | None = None,
-                 localization_config: LocalizationConfig | None = None, store: str | None = None,
-                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0, spares: int = 1):
+                 localization_config: LocalizationConfig | dict | None = None, store: str | None = None,
+                 holder: str | None = None, fleet: bool = False, lock_timeout: float = 10.0, spares: int = 0,
+                 pool: int | None = None):
         if max_queue < 1 or max_robots < 1:
             raise ValueError("max_queue and max_robots must be >= 1")
         if workers not in ("process", "thread"):
             raise ValueError(f"workers must be 'process' or 'thread', not {workers!r}")
         self.workers = workers
-        self.prewarm = prewarm and spares > 0
-        self.spares = max(0, int(spares))
-        #: idle pipeline processes, imported and waiting for a robot (``spares`` of them)
-        self._spares: list[ProcessBackend] = []
+        self.prewarm = prewarm
+        self.pool_size = pool_size(pool)
+        #: the worker processes (process workers; made by start())
+        self.pool: Optional[WorkerPool] = None
+        #: the pipeline configs with every default, as JSON (pipeline_json); None until started
+        self._pipeline_json: Optional[dict] = None
         self.settings = settings if settings is not None else ZenohSettings(listen=DEFAULT_SERVE_LISTEN)
-        self.pipeline_config = pipeline_config or PipelineConfig()
+        self.pipeline_config = pipeline_config
         self.max_queue = max_queue
         self.max_robots = max_robots
         self.max_input_bytes = max_input_bytes
@@ -227,13 +243,12 @@ class ZenlocService:
             raise BadInput("--map and --data-dir (--store) exclude each other: robots localizing on a frozen map "
                            "add nothing to it, so there is nothing to store")
         if map_file is not None:
-            map_info = read_map(map_file)  # fail now, not in each robot's worker
-            if not map_info.keyframes:
+            map_robot, map_keys = map_keyframes(map_file)  # fail now, not in each robot's worker
+            if not map_keys:
                 raise DataError(f"map {map_file} holds no keyframes")
-            log.info("localization mode: map %s (%d keyframes, robot %s)", map_file, len(map_info.keyframes),
-                     map_info.robot)
+            log.info("localization mode: map %s (%d keyframes, robot %s)", map_file, map_keys, map_robot)
         self._factory: Factory = pipeline_factory or PipelineSettings(
-            self.pipeline_config, localization_config or LocalizationConfig(),
+            pipeline_config, localization_config,
             None if map_file is None else str(map_file), store=self.store, holder=holder,
             lock_timeout=lock_timeout, steal=fleet)
         self.queries = QueryHandlers(self)
@@ -269,16 +284,14 @@ class ZenlocService:
     def start(self) -> "ZenlocService":
         if self._running or self._stopped:
             raise RuntimeError("a ZenlocService can be started once")
+        self._start_workers()  # first: a bad pipeline config fails here, before any session
         if self._session is None:
             try:
                 self._session = zenoh.open(make_config(self.settings))
             except zenoh.ZError as exc:
+                self._stop_pool()
                 where = ", ".join(self.settings.listen + self.settings.connect) or "no endpoints"
                 raise ServiceUnavailable(f"cannot open zenoh session ({where}): {exc}") from None
-        if self.store is not None and is_url(self.store):
-            os.environ["ZENLOC_WORKER_STORE"] = "postgresql"  # pipeline processes import psycopg up front
-        if self.workers == "process" and self.prewarm:
-            self._spares = [ProcessBackend() for _ in range(self.spares)]
         self._started_at = time.monotonic()
         self._running = True
         s = self._session
@@ -310,6 +323,34 @@ class ZenlocService:
                  ", ".join(self.settings.listen) or "-", ", ".join(self.settings.connect) or "-")
         return self
 
+    def _start_workers(self) -> None:
+        """The worker pool (process workers), its first worker ready: the pipeline settings
+        checked there (thread workers: here), or BadInput."""
+        if self.workers == "thread":
+            from service.host import settings_json  # noqa: PLC0415 (thread workers: the pipelines live here)
+
+            self._pipeline_json = settings_json(self._factory)
+            return
+        if self.store is not None and is_url(self.store):
+            os.environ["ZENLOC_WORKER_STORE"] = "postgresql"  # pipeline processes import psycopg up front
+        self.pool = WorkerPool(self.pool_size, self._factory, prewarm=self.prewarm).start()
+        try:
+            self._pipeline_json = self.pool.wait_ready()
+        except BaseException:
+            self._stop_pool()
+            raise
+        log.info("pipeline workers: %d process%s (pids %s)", self.pool_size, "es" if self.pool_size > 1 else "",
+                 ", ".join(str(w.pid) for w in self.pool.live()))
+
+    def _stop_pool(self, timeout: float = 2.0) -> None:
+        if self.pool is not None:
+            self.pool.close(timeout)
+
+    def pipeline_json(self) -> Optional[dict]:
+        """The robots' pipeline configs with every default filled in, as JSON ({"mapping": ...,
+        "localization": ...}), as the pipelines got them; None for a test's pipeline factory."""
+        return self._pipeline_json
+
     def stop(self, drain: Optional[bool] = None) -> None:
         """Stop input, stop workers (drain or discard), undeclare everything, close the session."""
         with self._lock:
@@ -318,7 +359,6 @@ class ZenlocService:
             self._stopped = True
             self._running = False
             robots = list(self._robots.values())
-            spares, self._spares = self._spares, []
         drain = self.drain_on_stop if drain is None else drain
         self._halt.set()
         if self.fleet is not None:
@@ -335,10 +375,11 @@ class ZenlocService:
                     log.warning("robot %s: worker still busy after %.0f s; leaving it (daemon thread)",
                                 robot.name, self.stop_timeout)
             for robot in robots:
-                robot.close(max(1.0, deadline - time.monotonic()))
+                # process workers: each robot's drop is queued on its worker (not waited for one
+                # by one), and the pool's "close" after them; the pool waits for them all at once
+                robot.close(0.0 if self.pool is not None else max(1.0, deadline - time.monotonic()))
                 robot.undeclare()
-            for spare in spares:
-                spare.close(2.0)
+            self._stop_pool(max(2.0, deadline - time.monotonic()))
             for ent in self._queryables:  # after the workers: pending trajectory queries got answered
                 self._undeclare(ent)
             self._subscribers.clear()
@@ -401,17 +442,14 @@ class ZenlocService:
     SUPERVISE_EVERY = 0.2
 
     def _supervise(self) -> None:
-        """Every SUPERVISE_EVERY s: a robot whose pipeline process died gets another at once, on
-        its worker (Robot.supervise), even when no message comes to find out."""
-        last_spawn = 0.0
+        """Every SUPERVISE_EVERY s: a pool worker that died is started again, and each robot
+        whose pipeline process died gets a new one at once, on its own thread
+        (Robot.supervise), even when no message comes to find out."""
         while not self._halt.wait(self.SUPERVISE_EVERY):
-            now = time.monotonic()
-            if self.prewarm and now - last_spawn > 2.0:
-                with self._lock:
-                    if self._running and len(self._spares) < min(self.spares,
-                                                                 self.max_robots - len(self._robots) - 1):
-                        self._spares.append(ProcessBackend())
-                        last_spawn = now
+            try:
+                self.pool.check()
+            except Exception:
+                log.exception("the worker pool's supervision failed")
             for robot in self.robot_list():
                 try:
                     if not robot.restart_requested and robot.backend_dead():
@@ -525,20 +563,10 @@ class ZenlocService:
             # robot's lock; its database sessions are ended after a moment rather than waited for
             factory = dataclasses.replace(factory, terminate_after=0.5)
         if self.workers == "thread":
+            from service.host import RobotHost  # noqa: PLC0415
+
             return RobotHost(name, factory)
-        backend = None
-        while self._spares and backend is None:
-            backend = self._spares.pop(0)
-            if not backend.alive():
-                backend.close(0.5)
-                backend = None
-        if backend is None:
-            backend = ProcessBackend()
-        if self.prewarm and not self._spares and len(self._robots) + 1 < self.max_robots:
-            self._spares.append(ProcessBackend())  # Popen returns at once; the child imports meanwhile
-        # the rest is refilled by the supervisor, one at a time: a host taking over many robots at
-        # once spends its CPU on restoring them, not on importing spares
-        return backend.assign(name, factory)
+        return self.pool.assign(name, factory)  # never blocks: the robot is opened there meanwhile
 
     # -- input ---------------------------------------------------------------------------------
     def _on_input(self, sample: zenoh.Sample) -> None:

@@ -122,8 +122,9 @@ def _figures(result, log_path: Path, seconds: Optional[float]) -> dict:
 
 
 def _peak_rss(figures: dict) -> None:
-    """Peak RSS of this process and of the largest finished child (the robot's pipeline
-    process); ``peak_rss_mb`` is their sum, an upper bound of the run's footprint."""
+    """Peak RSS of this process and of the largest finished child (the service's pipeline
+    worker process: one, ``--pool 1``); ``peak_rss_mb`` is their sum, an upper bound of the
+    run's footprint."""
     kib = 1024.0  # ru_maxrss is in KiB on Linux
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kib
     child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / kib
@@ -195,6 +196,7 @@ def run(
     matcher: Optional[str] = typer.Option(None, "--matcher", help=MATCHER_HELP),
     map_out: Optional[Path] = typer.Option(None, "--map-out", help="save the map made from the log "
                                            "(for zenloc serve --map)"),
+    pool: int = typer.Option(1, "--pool", min=1, help="the service's worker processes (one robot: one)"),
     scan_topic: Optional[str] = SCAN_TOPIC_OPT,
     odom_topic: Optional[str] = ODOM_TOPIC_OPT,
     log_level: str = typer.Option("WARNING", "--log-level"),
@@ -212,8 +214,9 @@ def run(
         name = robot or _default_robot(log_path)
         cfg = _load_config(config, matcher)
         service_settings, robot_settings = loopback_pair()
-        # the service first: its spare pipeline process imports while the log is read
-        with ZenlocService(service_settings, cfg.pipeline) as service, open_session(robot_settings) as session:
+        # the service first: its worker process imports the pipeline while the log is read
+        with ZenlocService(service_settings, cfg.pipeline, pool=pool) as service, \
+                open_session(robot_settings) as session:
             data = _read_input(log_path, seconds, scan_topic, odom_topic)
             rel = _read_relations(relations) if relations is not None else None
             with _progress(len(data.scans), f"zenloc {name}", progress) as update:
@@ -222,7 +225,7 @@ def run(
             status = service.robot_status(name)
             map_data = _fetch_map(session, name, timeout) if map_out is not None else None
         figures = _figures(result, log_path, seconds)
-        figures["matcher"] = cfg.pipeline.laser.matcher
+        figures["matcher"] = service.pipeline_json()["mapping"]["laser"]["matcher"]
         figures["keyframes"] = status.keyframes
         figures["loop_closures"] = {"accepted": status.loop_closures_accepted,
                                     "rejected": status.loop_closures_rejected,

@@ -38,10 +38,13 @@ def serve(
     store_password_file: Optional[Path] = typer.Option(
         None, "--store-password-file", envvar="ZENLOC_STORE_PASSWORD_FILE",
         help="the PostgreSQL store's password: a file whose first line it is (never in the URL)"),
-    workers: str = typer.Option("process", "--workers", help="where each robot's pipeline runs: process (its "
-                                "own, supervised: restarted from the store if it dies) or thread"),
-    spares: int = typer.Option(1, "--spares", min=0, help="idle pipeline processes kept imported and ready "
-                               "(a fleet host taking over a failed host's robots wants several)"),
+    workers: str = typer.Option("process", "--workers", help="where the robots' pipelines run: process (a pool "
+                                "of worker processes they share, supervised: a robot whose worker dies is "
+                                "restored from the store on another) or thread (in the service process)"),
+    pool: Optional[int] = typer.Option(None, "--pool", min=1, help="worker processes the robots share "
+                                       "(default: one per core)"),
+    spares: int = typer.Option(0, "--spares", min=0, help="ignored (the worker pool replaced the spare "
+                               "per-robot processes); kept so that older command lines still run"),
     fleet: bool = typer.Option(False, "--fleet", help="one of several hosts on the --store postgresql:// "
                                "database: robots are shared out over the live hosts (rendezvous hashing)"),
     host_id: Optional[str] = typer.Option(None, "--host-id", help="this host's name in the fleet "
@@ -129,7 +132,7 @@ def serve(
             with ZenlocService(cfg.zenoh, cfg.pipeline, max_queue=cfg.max_queue, max_robots=cfg.max_robots,
                                max_input_bytes=cfg.max_input_bytes, max_stamp_jump=cfg.max_stamp_jump,
                                data_dir=cfg.data_dir, store=cfg.store, map_file=cfg.map,
-                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers, spares=spares,
+                               fleet=cfg.fleet, holder=cfg.host_id, workers=workers, pool=pool,
                                localization_config=cfg.localization) as service:
                 service.run_forever(stop, cfg.status_every)
         finally:
@@ -229,11 +232,9 @@ def _load_config(config: Optional[Path], matcher: Optional[str]):
             raise DataError(f"cannot read {config}: {exc}") from None
         except ValidationError as exc:
             raise BadInput(f"invalid config {config}: {first_problem(exc)}") from None
-    if matcher is not None:
+    if matcher is not None:  # checked with the rest of the pipeline's config, by the pipeline workers
         d = cfg.model_dump()
-        d["pipeline"]["laser"]["matcher"] = matcher
-        try:
-            cfg = ServiceConfig.model_validate(d)
-        except ValidationError as exc:  # the config names the matchers it knows
-            raise BadInput(f"--matcher: {first_problem(exc)}") from None
+        laser = d["pipeline"].get("laser")
+        d["pipeline"]["laser"] = {**(laser if isinstance(laser, dict) else {}), "matcher": matcher}
+        cfg = ServiceConfig.model_validate(d)
     return cfg
