@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import pickle
 import sys
 import tempfile
 from pathlib import Path
@@ -246,7 +247,8 @@ def _info(hosts: dict) -> dict:
 def worker_main(conn) -> None:
     """Serve requests on ``conn`` until "close" or EOF: ``(id, op, robot, args)`` in,
     ``(id, "ok", value)`` or ``(id, "err", (code, message))`` out, one at a time in the order
-    they came.
+    they came; ``args`` and the value are pickled apart from the frame, so one that does not
+    unpickle (or pickle) on the other side fails its request alone, not the connection.
 
     ``robot`` is the handle id the service gave the robot (a robot dropped and opened again
     gets a new one, so a late request of its old handle never reaches its new pipeline). Ops:
@@ -258,32 +260,39 @@ def worker_main(conn) -> None:
     try:
         while True:
             try:
-                rid, op, robot, args = conn.recv()
+                rid, op, robot, blob = conn.recv()
             except (EOFError, OSError):
                 return
             if op == "close":
                 return
             host = hosts.get(robot)
-            name = getattr(host, "name", args[0] if op == "open" else robot)
+            name = getattr(host, "name", robot)
             try:
-                reply = (rid, "ok", _serve(hosts, op, robot, host, args))
+                args = pickle.loads(blob)
+                if op == "open":
+                    name = args[0]
+                status, value = "ok", _serve(hosts, op, robot, host, args)
             except Exception as exc:
+                status = "err"
                 if op == "open":  # as a robot's own process answered it: the code, and what failed
                     wlog.exception("robot %s: cannot create its pipeline", name)
-                    reply = (rid, "err", (exc.code if isinstance(exc, ZenlocError) else "internal",
-                                          f"cannot create pipeline: {type(exc).__name__}: {exc}"))
+                    value = (exc.code if isinstance(exc, ZenlocError) else "internal",
+                             f"cannot create pipeline: {type(exc).__name__}: {exc}")
                 elif isinstance(exc, ZenlocError):
-                    reply = (rid, "err", (exc.code, str(exc)))
+                    value = (exc.code, str(exc))
                 else:
                     wlog.exception("robot %s: %s failed", name, op)
-                    reply = (rid, "err", ("internal", f"{type(exc).__name__}: {exc}"))
+                    value = ("internal", f"{type(exc).__name__}: {exc}")
             try:
-                conn.send(reply)
+                out = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as exc:
+                wlog.exception("robot %s: the reply to %s does not pickle", name, op)
+                status, out = "err", pickle.dumps(("internal", f"its reply does not pickle: {type(exc).__name__}: "
+                                                               f"{exc}"))
+            try:
+                conn.send((rid, status, out))
             except (EOFError, OSError):
                 return
-            except Exception as exc:  # the value would not pickle; nothing was sent, so say so
-                wlog.exception("robot %s: the reply to %s could not be sent", name, op)
-                conn.send((rid, "err", ("internal", f"its reply could not be sent: {type(exc).__name__}: {exc}")))
     finally:
         for host in hosts.values():
             try:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import pickle
 import queue
 import sys
 import threading
@@ -178,7 +179,8 @@ class WorkerProcess:
     Python's Lock does not hand over in the order threads came; with ids the requests wait in
     the socket in arrival order and the worker goes from one to the next at once. And nothing
     but a robot's own wait blocks: ``submit`` only queues (never a socket write that a busy
-    worker's full buffer could hold up, e.g. under the service's lock).
+    worker's full buffer could hold up, e.g. under the service's lock). A request's args and
+    its reply's value are pickled apart from the frame (service/host.py: worker_main).
     """
 
     def __init__(self, index: int, hello: Factory | None = None):
@@ -241,23 +243,36 @@ class WorkerProcess:
             item = self._out.get()
             if item is None:
                 break
+            rid, op, robot, args = item
+            try:  # the args apart from the frame: one that does not pickle fails its request alone
+                blob = pickle.dumps(args, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as exc:
+                self._fail(rid, InternalError(f"{op} could not be sent to the pipeline process: "
+                                              f"{type(exc).__name__}: {exc}"))
+                continue
             try:
-                self.conn.send(item)
+                self.conn.send((rid, op, robot, blob))
             except (OSError, ValueError):   # gone (the reader says so), or closed by us
                 break
-            except Exception as exc:        # it would not pickle: that request alone fails
-                with self._lock:
-                    fut = self._pending.pop(item[0], None)
-                if fut is not None:
-                    fut.set_exception(InternalError(f"{item[1]} could not be sent to the pipeline process: "
-                                                    f"{type(exc).__name__}: {exc}"))
+
+    def _fail(self, rid: int, exc: BaseException) -> None:
+        with self._lock:
+            fut = self._pending.pop(rid, None)
+        if fut is not None:
+            fut.set_exception(exc)
 
     def _read(self) -> None:
         while True:
             try:
-                rid, status, value = self.conn.recv()
+                rid, status, blob = self.conn.recv()
             except Exception:   # EOF: the process is gone (or we closed it)
                 break
+            try:
+                value = pickle.loads(blob)
+            except Exception as exc:  # (a class this process does not have): that request alone fails
+                self._fail(rid, InternalError(f"the pipeline process's reply does not unpickle here: "
+                                              f"{type(exc).__name__}: {exc}"))
+                continue
             with self._lock:
                 fut = self._pending.pop(rid, None)
             if fut is not None:

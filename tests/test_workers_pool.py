@@ -14,14 +14,25 @@ import signal
 import pytest
 
 from proto import keys
-from proto.errors import BadInput
+from proto.errors import BadInput, InternalError
 from proto.models import ScanAck, Trajectory2D
-from service.workers import PipelineSettings, WorkerPool
+from service.workers import PipelineSettings, WorkerFailed, WorkerPool
 from tests.test_isolation import crash_for_some
 from tests.test_service_support import harness, odom, scan, status_of  # noqa: F401 (fixture)
 from tests.test_supervision import _move
 
 pytestmark = pytest.mark.timeout(120)
+
+
+def _explode():
+    raise RuntimeError("this does not unpickle")
+
+
+class Unpickles:
+    """Pickles, and fails to unpickle in the worker."""
+
+    def __reduce__(self):
+        return _explode, ()
 
 
 def test_robots_go_to_the_least_loaded_worker_and_a_closed_one_is_dropped_there():
@@ -39,6 +50,12 @@ def test_robots_go_to_the_least_loaded_worker_and_a_closed_one_is_dropped_there(
         assert not handles[0].alive() and handles[2].alive()
         assert pool.assign("r3", PipelineSettings()).worker.index == 0   # 1 and 1: the first
         assert [w.pid for w in pool.live()] == [h.proc.pid for h in handles[:2]]  # the same two processes
+        # a request whose args do not pickle here, or do not unpickle there, fails alone
+        with pytest.raises(InternalError, match="could not be sent"):
+            handles[2].add_odometry(lambda: 0, 0.0, 0.0, 0.0)
+        with pytest.raises(WorkerFailed, match="this does not unpickle"):
+            handles[2].add_odometry(Unpickles(), 0.0, 0.0, 0.0)
+        assert handles[2].alive() and handles[2].add_odometry(1e6 + 9, 0.0, 0.0, 0.0).pose is not None
     finally:
         pool.close()
 
