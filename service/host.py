@@ -40,10 +40,15 @@ log = logging.getLogger("zenloc.service")
 
 
 class RobotHost:
-    """One robot's pipeline and the operations the service calls on it (plain-data results)."""
+    """One robot's pipeline and the operations the service calls on it (plain-data results).
 
-    def __init__(self, name: str, factory: Factory):
+    ``background`` (a pool worker's hosts): a 2D mapping pipeline's loop searches leave the
+    scan's path (LaserMapping.background) and the worker does them in ``idle`` when no request
+    waits; otherwise each runs in the scan that made its keyframe."""
+
+    def __init__(self, name: str, factory: Factory, background: bool = False):
         self.name = name
+        self.background = background
         self.factory = factory
         self.store = None
         self.pipeline: Optional[Pipeline] = None
@@ -68,7 +73,7 @@ class RobotHost:
         if stored.scans:
             pipe = self.factory.make(self.name, "laser2d")
             pipe.restore(stored)
-            self.pipeline = pipe
+            self.pipeline = self._background(pipe)
             log.warning("robot %s: resumed from %s (%d keyframes, %d factors, %d scans)", self.name, path,
                         len(stored.keyframes), len(stored.factors), len(stored.scans))
 
@@ -80,13 +85,28 @@ class RobotHost:
         kind = sensor_kind(type(msg))
         pipe = self.pipeline
         if pipe is None:
-            pipe = self.factory.make(self.name, kind)
+            pipe = self._background(self.factory.make(self.name, kind))
             pipe.continue_from(self.before)
             self.pipeline, self.before = pipe, None
         elif pipe.kind != kind:
             raise BadInput(f"robot {self.name!r} {_DOING.get(pipe.kind, pipe.kind)}; "
                            f"{plural(type(msg))} are refused")
         return pipe
+
+    def _background(self, pipe: Pipeline) -> Pipeline:
+        if self.background and hasattr(pipe, "run_deferred"):
+            pipe.background = True
+        return pipe
+
+    def idle(self) -> bool:
+        """One waiting loop search of this robot's, if it has one; True if it did one. Its
+        loops join the graph with the robot's next batch, and reach the store with the next
+        scan's rows (a crash before then loses only those loop chances, not the map)."""
+        pipe = self.pipeline
+        if pipe is None or not getattr(pipe, "deferred", 0):
+            return False
+        pipe.run_deferred(1)
+        return True
 
     def add(self, msg) -> tuple[Outcome, Counters]:
         """One scan (LaserScan2D, SpinningSweep, TurntableFrame); stored before it returns."""
@@ -241,7 +261,9 @@ def _memory_kb() -> tuple[int, int]:
 def _info(hosts: dict) -> dict:
     rss, hwm = _memory_kb()
     return {"pid": os.getpid(), "robots": sorted(h.name for h in hosts.values()), "rss_kb": rss, "hwm_kb": hwm,
-            "modules": [m for m in WATCHED if m in sys.modules]}
+            "modules": [m for m in WATCHED if m in sys.modules],
+            # each robot's loop searches still to do in the background (RobotHost.idle)
+            "searches_waiting": {h.name: int(getattr(h.pipeline, "deferred", 0)) for h in hosts.values()}}
 
 
 def worker_main(conn) -> None:
@@ -257,9 +279,18 @@ def worker_main(conn) -> None:
     request raises is that request's reply; no other robot's RobotHost is touched."""
     wlog = logging.getLogger("zenloc.worker")
     hosts: dict[int, RobotHost] = {}
+    turn = 0          # whose waiting loop search is next (round robin over the robots)
     try:
         while True:
             try:
+                # Requests first; with none waiting, one robot's waiting loop search, then look
+                # again (a search is tens of ms: a request waits for at most one).
+                while not conn.poll(0 if hosts else None):
+                    robots = list(hosts.values())
+                    if not any(_idle(robots[(turn + i) % len(robots)], wlog) for i in range(len(robots))):
+                        conn.poll(None)          # nothing to do: wait for the next request
+                        break
+                    turn += 1
                 rid, op, robot, blob = conn.recv()
             except (EOFError, OSError):
                 return
@@ -301,6 +332,15 @@ def worker_main(conn) -> None:
                 wlog.exception("robot %s: closing it failed", host.name)
 
 
+def _idle(host: RobotHost, wlog) -> bool:
+    """host.idle(), its exceptions logged (the pipeline undoes a failed search itself)."""
+    try:
+        return host.idle()
+    except Exception:
+        wlog.exception("robot %s: its background loop search failed", host.name)
+        return False
+
+
 def _serve(hosts: dict, op: str, robot: int, host: Optional[RobotHost], args: tuple):
     """One request's value (worker_main)."""
     if op == "hello":
@@ -311,7 +351,7 @@ def _serve(hosts: dict, op: str, robot: int, host: Optional[RobotHost], args: tu
         name, factory = args
         if host is not None:
             raise InternalError(f"robot {name!r}: opened twice on one pipeline process")
-        hosts[robot] = RobotHost(name, factory)
+        hosts[robot] = RobotHost(name, factory, background=True)
         return None
     if op == "drop":
         if host is not None:

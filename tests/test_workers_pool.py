@@ -131,3 +131,35 @@ def test_a_killed_worker_brings_back_all_its_robots_from_the_store(harness, tmp_
         assert ok and isinstance(traj, Trajectory2D) and len(traj.stamps) == n, (r, traj)
     assert h.service.pool.restarts == 1 and len(h.service.pool.live()) == 2
     assert all(h.service._robots[r].backend.proc.pid != proc.pid for r in victims)
+
+
+@pytest.mark.realdata
+def test_a_workers_idle_time_does_its_robots_loop_searches(intel_head):
+    """A pool worker answers a keyframe's scan before its loop search, and does the search
+    when no request waits: after the last scan, with no request sent, the waiting searches
+    (at most loop_lag of them) drain, and their loops are in the robot's counters."""
+    import time
+
+    from formats.carmen import OdomRecord
+    from service.replay import _odometry, _scan
+
+    pool = WorkerPool(1, PipelineSettings()).start()
+    try:
+        pool.wait_ready()
+        h = pool.assign("intel", PipelineSettings())
+        t0 = intel_head.records[0].stamp
+        for r in intel_head.records:
+            if r.stamp - t0 > 400:
+                break
+            if isinstance(r, OdomRecord):
+                h.add_odometry(r.stamp, r.x, r.y, r.theta)
+            else:
+                h.add(_scan(r, "laser"))
+        deadline = time.monotonic() + 60
+        while (waiting := pool.info()[0]["searches_waiting"]["intel"]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert waiting == 0
+        counters = h.counters()
+        assert counters.loops_accepted > 20 and counters.keyframes > 100   # Intel's return near 360 s closed
+    finally:
+        pool.close()
