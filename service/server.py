@@ -67,7 +67,7 @@ except Exception:  # not installed (running from a checkout)
     VERSION = "0.1.0"
 
 DEFAULT_MAX_QUEUE = 256
-DEFAULT_MAX_ROBOTS = 64
+DEFAULT_MAX_ROBOTS = 128   # the pool holds a robot in ~1.3 MB (benchmarks/bench_memory.py: 100 robots, 551 MB)
 # A MAX_BEAMS scan is ~33 KiB, a 60 x 1,081 spinning-laser sweep ~260 KiB; 4 MiB leaves a
 # denser 3D sensor room and still bounds what one message can cost.
 DEFAULT_MAX_INPUT_BYTES = 4 << 20
