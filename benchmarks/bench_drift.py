@@ -142,7 +142,7 @@ def main():
                   f"{r['rot_std_deg']:.3f} deg, >0.2 m {100 * r['over_0.2m']:.1f} %; loops {r['loops_accepted']} "
                   f"(in graph {r['loops_in_graph']}, removed {r['removed']}), held {prec}{tp}; "
                   f"wall {r['wall_s']:.0f} s, cpu {r['cpu_s']:.0f} s; place {r['place_ms']['median']:.2f} ms, "
-                  f"loop search {r['loop_ms']['median']:.1f} ms median / {r['loop_ms']['p99']:.0f} p99 per keyframe")
+                  f"loop search {r['loop_ms']['median']:.1f} ms median / {r['loop_ms']['p99']:.0f} p99 per search")
         if "clean" in res:
             c, b = res["clean"], res["corrupted"]
             print(f"  ratio corrupted / clean: trans {b['trans_mean'] / c['trans_mean']:.2f}x, "
