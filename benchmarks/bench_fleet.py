@@ -62,7 +62,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from bench_load import _cpu_seconds, _latency, _segment, _status_kib  # noqa: E402  (beside this script)
+from bench_load import _cpu_seconds, _latency, _segment, _status_kib, _tree  # noqa: E402  (beside this script)
 
 DATA = ROOT.parent / "shared" / "data" / "carmen"
 LOGS = {"intel": "intel.clf.bz2", "fr079": "fr079.clf.bz2"}
@@ -73,20 +73,6 @@ SERVICE_MAX_ROBOTS = 64  # service/server.py DEFAULT_MAX_ROBOTS: above it the be
 
 
 # --------------------------------------------------------------------------- /proc
-
-
-def _tree(pid: int) -> list[int]:
-    """The process and all of its descendants (workers, a pool, a forkserver's children)."""
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        out.append(p)
-        try:
-            for task in Path(f"/proc/{p}/task").iterdir():
-                todo += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return out
 
 
 def _mem_available_mb() -> float:

@@ -73,17 +73,17 @@ def _status_kib(pid: int, field: str) -> int:
 
 
 def _tree(pid: int) -> list[int]:
-    """The process and its children (the service's pipeline processes)."""
-    out = [pid]
-    try:
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            out += [int(c) for c in (task / "children").read_text().split()]
-    except OSError:
-        pass
+    """The process and all of its descendants (the service's worker processes)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        try:
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
     return out
-
-
-# --------------------------------------------------------------------------- one robot (a child process)
 
 
 def _segment(log, offset: float, seconds: float, max_gap: float = 5.0):

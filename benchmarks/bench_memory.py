@@ -38,11 +38,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-DATA = Path("/work/shared/data/carmen") if Path("/work/shared/data/carmen").is_dir() else \
-    ROOT.parent / "shared" / "data" / "carmen"
+DATA = ROOT.parent / "shared" / "data" / "carmen"
 INTEL = DATA / "intel.clf.bz2"
 PYTHON = sys.executable
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+from bench_load import _cpu_seconds, _status_kib, _tree  # noqa: E402  (beside this script)
 
 #: a robot-side process of its own querying a robot's pose every 20 ms (as PoseProber does) until
 #: its stdin closes, then printing the latencies: not slowed by this process's replays' GIL
@@ -57,40 +58,16 @@ print(json.dumps(prober.latencies_ms))
 """
 
 
-def _status_kib(pid: int) -> dict:
-    out = {}
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith(("VmRSS:", "VmHWM:")):
-                out[line.split(":")[0]] = int(line.split()[1])
-    except OSError:
-        pass
-    return out
-
-
 def _children(pid: int) -> list[int]:
-    out = []
-    try:
-        for task in Path(f"/proc/{pid}/task").iterdir():
-            out += [int(c) for c in (task / "children").read_text().split()]
-    except OSError:
-        pass
-    return sorted(set(out))
-
-
-def cpu_seconds(pid: int) -> float:
-    """user + sys of one live process (0 when it is gone)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """The service's descendants (its worker processes)."""
+    return sorted(set(_tree(pid)[1:]))
 
 
 def memory(pid: int) -> dict:
     """MB now and at peak of the service process and of each of its children (the workers)."""
-    own = _status_kib(pid)
-    kids = {c: _status_kib(c) for c in _children(pid)}
+    own = {f: _status_kib(pid, f) for f in ("VmRSS", "VmHWM")}
+    kids = {c: {f: _status_kib(c, f) for f in ("VmRSS", "VmHWM")} for c in _children(pid)}
+    kids = {c: {f: v for f, v in m.items() if v} for c, m in kids.items()}
     kids = {c: m for c, m in kids.items() if m}
     mb = 1 / 1024
     return {"service_mb": own.get("VmRSS", 0) * mb, "service_peak_mb": own.get("VmHWM", 0) * mb,
@@ -159,7 +136,7 @@ def fleet(robots: list[int], scans: int, pool: int | None, parallel: int, say=pr
                 lock = threading.Lock()
                 failed: list[str] = []
                 t0 = time.perf_counter()
-                cpu0 = cpu_seconds(proc.pid), sum(cpu_seconds(c) for c in _children(proc.pid))
+                cpu0 = _cpu_seconds(proc.pid), sum(_cpu_seconds(c) for c in _children(proc.pid))
 
                 def work() -> None:
                     while True:
@@ -184,7 +161,7 @@ def fleet(robots: list[int], scans: int, pool: int | None, parallel: int, say=pr
                 for t in threads:
                     t.join()
                 wall = time.perf_counter() - t0
-                cpu = (cpu_seconds(proc.pid) - cpu0[0], sum(cpu_seconds(c) for c in _children(proc.pid)) - cpu0[1])
+                cpu = (_cpu_seconds(proc.pid) - cpu0[0], sum(_cpu_seconds(c) for c in _children(proc.pid)) - cpu0[1])
                 lat, control = [_latency(json.loads(p.communicate("", 60)[0])) for p in probers] or \
                     [{"count": 0}, {"count": 0}]
                 time.sleep(2.0)

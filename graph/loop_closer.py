@@ -160,7 +160,8 @@ class LoopCloser:
     def plan(self, row: int, poses: np.ndarray, cov: np.ndarray, graph: PoseGraph2D,
              keys: list[int], places: Sequence[Place] = ()) -> list[tuple]:
         """(row j, search window, guess, separation) to verify for keyframe ``row`` (its pose
-        poses[row], marginal ``cov``; not in the graph yet). ``keys``: the graph key of each
+        poses[row], marginal ``cov``; in the graph already when the pipeline runs the search after
+        the keyframe's update, as LaserMapping does). ``keys``: the graph key of each
         row; ``places``: place-recognition hypotheses. guess None: the graph's estimate;
         separation > 0: a loop the joint marginal excluded, which needs a confirming loop
         from that far along the path."""
@@ -171,7 +172,7 @@ class LoopCloser:
 
     def _relative_cov(self, j: int, row: int, poses: np.ndarray, cov: np.ndarray, graph: PoseGraph2D,
                       keys: list[int]) -> np.ndarray:
-        """Covariance of the new keyframe (row, not in the graph yet) relative to j, in its
+        """Covariance of the new keyframe (row) relative to j, in its
         tangent: iSAM2's joint marginal of j and the anchor (row - 1), carried along the new link."""
         B = adjoint(inverse(between(poses[row - 1], poses[row])))
         return B @ graph.relative_covariance(keys[j], keys[row - 1]) @ B.T + (cov - B @ self.book.marginals[row - 1] @ B.T)

@@ -68,7 +68,8 @@ class PipelineConfig(BaseModel):
     # (a chain link away, 0.25 m or 0.17 rad) learns little more from a search of its own, which
     # costs as much as the rest of its scan's processing. While no loop is found, every keyframe
     # searches (a return to a known place is caught at its first keyframe). Full logs, offline:
-    # Intel 0.0141 m with 0 or 1; FR079 0.0299 m with 0 or 1 (docs/benchmarks.md).
+    # Intel 0.0141 m with 0, 0.0140 m with 1; FR079 0.0299 m with 0, 0.0298 m with 1
+    # (docs/benchmarks.md, "Where the time goes").
     loop_rest: int = Field(1, ge=0, description="keyframes without a search after one that closed a loop")
     loop_batch: int = Field(5, ge=1, description="loops found go into the graph every n-th keyframe")
     # The loop search can run off the scan path (``LaserMapping.background``, set by a service
@@ -190,10 +191,9 @@ class LaserMapping(OdometryFusion):
         accepted = rejected = 0
         if result.new_keyframe is not None:
             self._insert_keyframe(result, odom_pose, stamp)
-            lag = self.config.loop_lag if self.background else 0
-            while len(self._deferred) > lag:
-                a, r = self._search(self._deferred.popleft())
-                accepted, rejected = accepted + a, rejected + r
+            over = len(self._deferred) - (self.config.loop_lag if self.background else 0)
+            if over > 0:
+                accepted, rejected = self.run_deferred(over)
         self.graph.add_scan(stamp, result.anchor, result.relative)
         pose, world_cov = self._place(self.graph.pose(result.anchor), self._anchor_cov, result, odom_pose, stamp)
         self.scans_processed += 1
